@@ -1,0 +1,358 @@
+"""MQN-CQR (Algorithm 1 of the paper): config, train state and one jitted update.
+
+Read top to bottom: config -> state -> critic loss (TD + conservative penalty) -> Lagrange
+and temperature steps -> actor loss (risk of Z) -> soft target update -> diagnostics.
+The same update with ``critic="iqn"`` is IQN-CQR / CODAC (the paper's Fig. 7 ablation).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from mqncqr.data.dataset import Batch
+from mqncqr.diagnostics import crossing_ratio, tail_means
+from mqncqr.fractions import SCHEMES, Fractions, fixed_fractions, sample_fractions
+from mqncqr.losses import (
+    conservative_term,
+    cql_gap,
+    lagrange_alpha,
+    lagrange_loss,
+    quantile_huber_loss,
+)
+from mqncqr.networks import (
+    ANCHORS,
+    GAP_WEIGHTS,
+    NONNEGS,
+    Critic,
+    TanhGaussianActor,
+    tanh_gaussian_sample,
+)
+from mqncqr.risk import RiskMeasure, estimate_risk
+
+PENALTIES = ("cql", "paper", "none")
+
+
+@dataclasses.dataclass(frozen=True)
+class MQNCQRConfig:
+    """Every hyperparameter of MQN-CQR. Defaults: the paper's with the project's default MQN."""
+
+    critic: str = "mqn"
+    """Critic type: 'mqn' (monotonic, never crosses) or 'iqn' (ordinary; IQN-CQR / CODAC)."""
+    anchor: str = "median"
+    """MQN: where the base value sits, 'median' (default) or 'bottom' (paper eq. 13)."""
+    gap_weight: str = "width"
+    """MQN: gap weight c_j, 'width' = C * fraction spacing (default) or 'count' = 1/(10N)."""
+    gap_scale: float = 32.0
+    """MQN: the constant C of the 'width' gap weighting."""
+    nonneg: str = "softplus"
+    """MQN: non-negativity of the gaps, 'softplus' (default) or 'relu' (released code)."""
+    grid_size: int = 8
+    """MQN 'width': quadrature cells used to read fractions that do not cover (0, 1)."""
+    hidden: int = 256
+    """Critic hidden width H."""
+    embed_dim: int = 64
+    """Cosine embedding size E of the fraction features."""
+    actor_hidden: int = 256
+    """Actor hidden width (two layers)."""
+    n_quantiles: int = 32
+    """N: fractions per sample for the prediction."""
+    n_target_quantiles: int = 32
+    """N': fractions per sample for the TD target."""
+    n_risk_quantiles: int = 32
+    """K: fractions used to estimate the actor's risk value."""
+    fraction_scheme: str = "iqn"
+    """Fraction sampling scheme: 'iqn' (released), 'uniform' or 'fixed'."""
+    risk: str = "neutral"
+    """Risk measure of the actor: neutral, cvar:ETA, wang:BETA, cpw:ETA, pow:ETA."""
+    released_cvar_clip: bool = False
+    """Compatibility: the released code's CVaR weights (1/eta)1{tau<eta} clipped at 5."""
+    gamma: float = 0.99
+    """Discount factor."""
+    kappa: float = 1.0
+    """Huber threshold of the quantile loss."""
+    target_update_rate: float = 5e-3
+    """Soft target update rate (Polyak)."""
+    target_policy: bool = False
+    """Draw the TD target's next action from a soft-updated policy copy (released code)."""
+    critic_lr: float = 3e-4
+    """Critic Adam learning rate."""
+    actor_lr: float = 3e-5
+    """Actor Adam learning rate."""
+    batch_size: int = 256
+    """Minibatch size B."""
+    penalty: str = "cql"
+    """Conservative penalty: 'cql' (released, default), 'paper' (eq. 15) or 'none'."""
+    min_z_weight: float = 10.0
+    """Weight w (alpha of eq. 15) of the conservative penalty."""
+    lagrange_threshold: float = 10.0
+    """'cql' Lagrange threshold kappa_lag; <= 0 turns the Lagrange multiplier off."""
+    lagrange_lr: float = 3e-4
+    """Adam learning rate of log alpha'."""
+    num_penalty_actions: int = 10
+    """'cql': actions per source (uniform, pi(s), pi(s')); 3x this many per state."""
+    learn_alpha: bool = True
+    """Learn the entropy temperature (else keep it fixed at `alpha`)."""
+    alpha: float = 0.2
+    """Entropy temperature: the fixed value, or the initial value when learned."""
+    alpha_lr: float = 3e-4
+    """Adam learning rate of log alpha."""
+    target_entropy: float | None = None
+    """Target entropy of the learned temperature; None means -|A|."""
+    diagnostics_batch: int = 32
+    """Samples of each minibatch used for the SPEC 5 diagnostics (0 turns them off)."""
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first bad field."""
+        choices = dict(critic=("mqn", "iqn"), anchor=ANCHORS, gap_weight=GAP_WEIGHTS,
+                       nonneg=NONNEGS, fraction_scheme=SCHEMES, penalty=PENALTIES)
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}={getattr(self, name)!r}: choose one of {allowed}")
+        for name in ("hidden", "embed_dim", "actor_hidden", "n_quantiles", "n_target_quantiles",
+                     "n_risk_quantiles", "batch_size", "num_penalty_actions", "grid_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be at least 1")
+        for name in ("critic_lr", "actor_lr", "lagrange_lr", "alpha_lr", "gap_scale", "kappa",
+                     "alpha"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be positive")
+        if not 0 <= self.gamma <= 1:
+            raise ValueError(f"gamma={self.gamma} must lie in [0, 1]")
+        if not 0 < self.target_update_rate <= 1:
+            raise ValueError(f"target_update_rate={self.target_update_rate} must lie in (0, 1]")
+        RiskMeasure.parse(self.risk)
+
+    @property
+    def critic_net(self) -> Critic:
+        return Critic(self.critic, self.hidden, self.embed_dim, self.anchor, self.gap_weight,
+                      self.gap_scale, self.nonneg, self.grid_size)
+
+
+@struct.dataclass
+class TrainState:
+    actor_params: dict
+    critic_params: dict  # twin critics stacked on a leading axis of size 2
+    target_critic_params: dict
+    target_actor_params: dict
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    log_alpha: jax.Array
+    alpha_opt: optax.OptState
+    log_alpha_prime: jax.Array
+    lagrange_opt: optax.OptState
+    step: jax.Array
+    act_dim: int = struct.field(pytree_node=False, default=1)
+
+
+def _optimizers(config: MQNCQRConfig):
+    return (optax.adam(config.actor_lr), optax.adam(config.critic_lr),
+            optax.adam(config.alpha_lr), optax.adam(config.lagrange_lr))
+
+
+def init(config: MQNCQRConfig, obs_dim: int, act_dim: int, key) -> TrainState:
+    """Fresh parameters; target networks start as exact copies of the online ones."""
+    config.validate()
+    actor_key, critic_key = jax.random.split(key)
+    actor = TanhGaussianActor(act_dim, config.actor_hidden)
+    actor_params = actor.init(actor_key, jnp.zeros((1, obs_dim)))
+    critic_params = config.critic_net.init(critic_key, obs_dim, act_dim, ensemble=2)
+    actor_tx, critic_tx, alpha_tx, lagrange_tx = _optimizers(config)
+    log_alpha = jnp.asarray(math.log(config.alpha), jnp.float32)
+    log_alpha_prime = jnp.asarray(0.0, jnp.float32)
+    copy = lambda tree: jax.tree.map(jnp.array, tree)  # noqa: E731
+    return TrainState(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_critic_params=copy(critic_params),
+        target_actor_params=copy(actor_params),
+        actor_opt=actor_tx.init(actor_params),
+        critic_opt=critic_tx.init(critic_params),
+        log_alpha=log_alpha,
+        alpha_opt=alpha_tx.init(log_alpha),
+        log_alpha_prime=log_alpha_prime,
+        lagrange_opt=lagrange_tx.init(log_alpha_prime),
+        step=jnp.asarray(0, jnp.int32),
+        act_dim=act_dim,
+    )
+
+
+def soft_update(target, online, rate: float):
+    """target <- (1 - rate) target + rate online, leaf by leaf."""
+    return jax.tree.map(lambda t, o: (1.0 - rate) * t + rate * o, target, online)
+
+
+def penalty_fraction(config: MQNCQRConfig, key, pred: Fractions, lead: tuple) -> tuple:
+    """The single fraction tau_c at which the penalty reads Z (one per update).
+
+    Returns (fractions to evaluate, index to read or None). Under `count` it is a random index
+    into the prediction's sorted set (released code); otherwise tau_c ~ U(0, 1), read alone
+    (IQN) or through the grid between the anchor and tau_c (MQN `width`).
+    """
+    if config.critic == "mqn" and config.gap_weight == "count":
+        index = jax.random.randint(key, (), 0, pred.tau.shape[-1])
+        tau = jnp.broadcast_to(pred.tau[:, None, :], lead + pred.tau.shape[-1:])
+        return Fractions(tau, jnp.broadcast_to(pred.widths[:, None, :], tau.shape), True), index
+    tau_c = jax.random.uniform(key, (), minval=1e-3, maxval=1 - 1e-3)
+    tau = jnp.full(lead + (1,), tau_c)
+    return Fractions(tau, jnp.ones_like(tau), full=False), 0
+
+
+def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
+    """One MQN-CQR update: critic, Lagrange, actor, temperature, targets. Pure; jit it."""
+    critic = config.critic_net
+    batch_size, act_dim = batch.actions.shape
+    actor = TanhGaussianActor(act_dim, config.actor_hidden)
+    risk = RiskMeasure.parse(config.risk)
+    actor_tx, critic_tx, alpha_tx, lagrange_tx = _optimizers(config)
+    keys = jax.random.split(key, 9)
+    alpha = jnp.exp(state.log_alpha) if config.learn_alpha else jnp.asarray(config.alpha)
+
+    # ---- TD target (eq. 18): min over the twin target critics, per fraction ----
+    pred = sample_fractions(config.fraction_scheme, keys[0], batch_size, config.n_quantiles)
+    targ = sample_fractions(config.fraction_scheme, keys[1], batch_size,
+                            config.n_target_quantiles)
+    policy = state.target_actor_params if config.target_policy else state.actor_params
+    next_action, next_logp = tanh_gaussian_sample(keys[2], *actor.apply(policy, batch.next_obs))
+    z_next = critic.quantiles(state.target_critic_params, batch.next_obs, next_action, targ)
+    z_next = jnp.min(z_next, axis=0)  # [B, N']
+    not_done = (1.0 - batch.dones)[:, None]  # [B, 1]
+    target = batch.rewards[:, None] + config.gamma * not_done * (
+        z_next - alpha * next_logp[:, None])  # [B, N']
+    target = jax.lax.stop_gradient(target)
+
+    # ---- actions for the conservative penalty (never differentiated) ----
+    m = config.num_penalty_actions
+    if config.penalty == "cql":
+        random_action = jax.random.uniform(keys[3], (batch_size, m, act_dim), minval=-1, maxval=1)
+        random_logq = jnp.full((batch_size, m), -act_dim * math.log(2.0))
+        pi_action, pi_logp = tanh_gaussian_sample(
+            keys[4], *actor.apply(state.actor_params, batch.obs), num=m)  # [B, M, A], [B, M]
+        next_pi_action, next_pi_logp = tanh_gaussian_sample(
+            keys[5], *actor.apply(state.actor_params, batch.next_obs), num=m)
+        ood_action = jnp.concatenate([random_action, pi_action, next_pi_action], 1)  # [B, 3M, A]
+        ood_logq = jnp.concatenate([random_logq, pi_logp, next_pi_logp], axis=1)  # [B, 3M]
+    else:
+        ood_action, _ = tanh_gaussian_sample(
+            keys[4], *actor.apply(state.actor_params, batch.obs), num=1)  # [B, 1, A]
+        ood_logq = jnp.zeros(ood_action.shape[:2])
+    ood_action = jax.lax.stop_gradient(ood_action)
+    ood_logq = jax.lax.stop_gradient(ood_logq)
+    ood_fractions, ood_index = penalty_fraction(config, keys[6], pred, ood_action.shape[:2])
+
+    def critic_loss_fn(critic_params):
+        z = critic.quantiles(critic_params, batch.obs, batch.actions, pred)  # [E, B, N]
+        qr = jax.vmap(lambda zk: quantile_huber_loss(
+            zk, pred.tau, target, targ.weights, config.kappa))(z)  # [E]
+        gaps = jnp.zeros(z.shape[0])
+        penalty = jnp.asarray(0.0)
+        if config.penalty != "none":
+            z_ood = critic.quantiles(critic_params, batch.obs[:, None, :], ood_action,
+                                     ood_fractions)[..., ood_index]  # [E, B, M']
+            if config.penalty == "cql":
+                gaps = jax.vmap(cql_gap, in_axes=(0, None, 0))(z_ood, ood_logq, z)  # [E]
+                penalty = conservative_term(gaps, state.log_alpha_prime, config.min_z_weight,
+                                            config.lagrange_threshold)
+            else:  # eq. 15: push Z of policy actions down
+                gaps = jnp.mean(z_ood, axis=(1, 2))  # [E]
+                penalty = config.min_z_weight * jnp.sum(gaps)
+        loss = jnp.sum(qr) + penalty
+        return loss, (jnp.mean(qr), gaps)
+
+    (critic_loss, (qr_loss, gaps)), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(
+        state.critic_params)
+    updates, critic_opt = critic_tx.update(grads, state.critic_opt, state.critic_params)
+    critic_params = optax.apply_updates(state.critic_params, updates)
+
+    # ---- Lagrange multiplier: from the value of the gap only ----
+    log_alpha_prime, lagrange_opt = state.log_alpha_prime, state.lagrange_opt
+    if config.penalty == "cql" and config.lagrange_threshold > 0:
+        lag_grad = jax.grad(lagrange_loss)(log_alpha_prime, gaps, config.min_z_weight,
+                                          config.lagrange_threshold)
+        lag_update, lagrange_opt = lagrange_tx.update(lag_grad, lagrange_opt)
+        log_alpha_prime = optax.apply_updates(log_alpha_prime, lag_update)
+
+    # ---- actor (eq. 21): maximise the risk of Z minus the entropy cost ----
+    def actor_loss_fn(actor_params):
+        action, logp = tanh_gaussian_sample(keys[7], *actor.apply(actor_params, batch.obs))
+        value = estimate_risk(critic, critic_params, batch.obs, action, risk, keys[8],
+                              config.n_risk_quantiles, config.fraction_scheme,
+                              config.released_cvar_clip)  # [E, B]
+        value = jnp.min(value, axis=0)  # [B]
+        return jnp.mean(alpha * logp - value), (logp, jnp.mean(value))
+
+    (actor_loss, (logp, risk_value)), actor_grads = jax.value_and_grad(
+        actor_loss_fn, has_aux=True)(state.actor_params)
+    actor_updates, actor_opt = actor_tx.update(actor_grads, state.actor_opt, state.actor_params)
+    actor_params = optax.apply_updates(state.actor_params, actor_updates)
+
+    # ---- entropy temperature ----
+    log_alpha, alpha_opt = state.log_alpha, state.alpha_opt
+    if config.learn_alpha:
+        target_entropy = (-float(act_dim) if config.target_entropy is None
+                          else config.target_entropy)
+        entropy_gap = jax.lax.stop_gradient(logp + target_entropy)
+        alpha_grad = jax.grad(lambda la: -jnp.mean(la * entropy_gap))(log_alpha)
+        alpha_update, alpha_opt = alpha_tx.update(alpha_grad, alpha_opt)
+        log_alpha = optax.apply_updates(log_alpha, alpha_update)
+
+    rate = config.target_update_rate
+    new_state = TrainState(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_critic_params=soft_update(state.target_critic_params, critic_params, rate),
+        target_actor_params=(soft_update(state.target_actor_params, actor_params, rate)
+                             if config.target_policy else state.target_actor_params),
+        actor_opt=actor_opt,
+        critic_opt=critic_opt,
+        log_alpha=log_alpha,
+        alpha_opt=alpha_opt,
+        log_alpha_prime=log_alpha_prime,
+        lagrange_opt=lagrange_opt,
+        step=state.step + 1,
+        act_dim=state.act_dim,
+    )
+    metrics = dict(
+        critic_loss=critic_loss,
+        qr_loss=qr_loss,
+        cql_gap=jnp.mean(gaps),
+        alpha_prime=lagrange_alpha(log_alpha_prime),
+        actor_loss=actor_loss,
+        risk_value=risk_value,
+        entropy=-jnp.mean(logp),
+        alpha=alpha,
+        target_mean=jnp.mean(target),
+    )
+    if config.diagnostics_batch > 0:
+        head = jax.tree.map(lambda x: x[: config.diagnostics_batch], batch)
+        metrics.update(critic_diagnostics(critic, critic_params, head, keys[3]))
+    return new_state, metrics
+
+
+def critic_diagnostics(critic: Critic, critic_params, batch: Batch, key) -> dict:
+    """SPEC 5: crossing ratio, Z_low/Z_mean/Z_high on the batch, Q of data vs random actions."""
+    batch_size, act_dim = batch.actions.shape
+    fixed = fixed_fractions(batch_size, 32)
+    first = jax.tree.map(lambda p: p[:1], critic_params)  # critic 0 only
+    z_data = jax.lax.stop_gradient(critic.quantiles(first, batch.obs, batch.actions, fixed)[0])
+    random_action = jax.random.uniform(key, (batch_size, act_dim), minval=-1, maxval=1)
+    z_rand = jax.lax.stop_gradient(critic.quantiles(first, batch.obs, random_action, fixed)[0])
+    z_low, z_mean, z_high = tail_means(z_data, fixed.tau)
+    return dict(crossing_ratio=crossing_ratio(z_data), z_low=z_low, z_mean=z_mean,
+                z_high=z_high, q_data=z_mean, q_random=jnp.mean(z_rand))
+
+
+def act(config: MQNCQRConfig, state: TrainState, obs):
+    """Deterministic action tanh(mean) for evaluation. obs [..., S] -> [..., A]."""
+    mean, _ = TanhGaussianActor(state.act_dim, config.actor_hidden).apply(state.actor_params, obs)
+    return jnp.tanh(mean)
+
+
+def quantiles(config: MQNCQRConfig, state: TrainState, obs, action, fractions: Fractions):
+    """Learned Z of both critics at the given fractions. -> [2, ..., N]."""
+    return config.critic_net.quantiles(state.critic_params, obs, action, fractions)

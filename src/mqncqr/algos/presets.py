@@ -1,0 +1,63 @@
+"""Named presets: overrides applied on top of an algorithm's defaults, in order.
+
+* `released`: the authors' MQN (bottom anchor, count weighting, ReLU gaps).
+* `released-code`: everything the released code does differently (its MQN, a soft-updated
+  target policy, clipped CVaR weights, target entropy -3).
+* `{env}-{level}-neutral` / `{env}-{level}-cvar0.1`: SPEC 2.6, the per-task settings behind
+  the paper's tables (min_z_weight, Lagrange threshold, actor lr, learned temperature).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+RELEASED = dict(anchor="bottom", gap_weight="count", nonneg="relu")
+RELEASED_CODE = dict(RELEASED, target_policy=True, released_cvar_clip=True, target_entropy=-3.0)
+
+# (min_z_weight, lagrange threshold (-1 = none), actor lr, learned entropy), SPEC 2.6
+PAPER_TASKS = {
+    ("halfcheetah", "random"): (1.0, 10.0, 3e-5, True),
+    ("halfcheetah", "medium"): (10.0, 10.0, 3e-5, False),
+    ("halfcheetah", "medium-replay"): (1.0, 10.0, 3e-5, True),
+    ("halfcheetah", "medium-expert"): (0.1, -1.0, 3e-4, False),
+    ("halfcheetah", "expert"): (10.0, -1.0, 3e-4, True),
+    ("hopper", "random"): (1.0, 10.0, 3e-5, True),
+    ("hopper", "medium"): (10.0, 10.0, 3e-5, True),
+    ("hopper", "medium-replay"): (1.0, 10.0, 3e-5, True),
+    ("hopper", "medium-expert"): (10.0, 10.0, 3e-5, False),
+    ("hopper", "expert"): (10.0, -1.0, 3e-5, False),
+    ("walker2d", "random"): (1.0, 10.0, 3e-5, True),
+    ("walker2d", "medium"): (10.0, 10.0, 3e-5, False),
+    ("walker2d", "medium-replay"): (1.0, 10.0, 3e-6, True),
+    ("walker2d", "medium-expert"): (10.0, 10.0, 3e-5, False),
+    ("walker2d", "expert"): (10.0, 10.0, 3e-5, False),
+}
+
+
+def _task_presets() -> dict:
+    presets = {}
+    for (env, level), (weight, threshold, actor_lr, learn_alpha) in PAPER_TASKS.items():
+        base = dict(min_z_weight=weight, lagrange_threshold=threshold, actor_lr=actor_lr,
+                    learn_alpha=learn_alpha)
+        presets[f"{env}-{level}-neutral"] = dict(base, risk="neutral")
+        presets[f"{env}-{level}-cvar0.1"] = dict(base, risk="cvar:0.1")
+    return presets
+
+
+PRESETS = {"released": RELEASED, "released-code": RELEASED_CODE, **_task_presets()}
+
+
+def apply_presets(config, names) -> object:
+    """Apply presets in order; unknown names and fields the config lacks raise ValueError."""
+    fields = {f.name for f in dataclasses.fields(config)}
+    for name in names:
+        if name not in PRESETS:
+            raise ValueError(f"unknown preset {name!r}; see `mqncqr presets` "
+                             f"(e.g. released, hopper-medium-cvar0.1)")
+        overrides = PRESETS[name]
+        unknown = sorted(set(overrides) - fields)
+        if unknown:
+            raise ValueError(f"preset {name!r} sets {unknown}, which "
+                             f"{type(config).__name__} does not have")
+        config = dataclasses.replace(config, **overrides)
+    return config

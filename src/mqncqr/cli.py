@@ -1,0 +1,116 @@
+"""Command-line interface: `mqncqr train | presets`.
+
+Bad input gets one line on stderr and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from mqncqr.data.dataset import DatasetError
+
+USAGE = """usage: mqncqr COMMAND [options]
+
+commands:
+  train      train an algorithm on a dataset (no arguments: the built-in default)
+  presets    list the named hyperparameter presets
+Run `mqncqr COMMAND --help` for the options of a command."""
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+def _fail(message: str) -> int:
+    print(f"mqncqr: error: {message}", file=sys.stderr)
+    return 2
+
+
+def cmd_train(argv: list[str]) -> int:
+    from mqncqr.algos import get_algorithm
+    from mqncqr.algos.presets import apply_presets
+    from mqncqr.tasks import get_task
+    from mqncqr.train import RunArgs, train
+
+    # First pass: algorithm, dataset and presets decide the defaults the full parser shows.
+    # Order: algorithm defaults -> the task's defaults -> presets -> explicit flags.
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--algo", default=RunArgs.algo)
+    pre.add_argument("--dataset", default=RunArgs.dataset)
+    pre.add_argument("--preset", nargs="*", default=[])
+    known, _ = pre.parse_known_args(argv)
+    algo = get_algorithm(known.algo)
+    task = get_task(known.dataset)
+    config = apply_presets(task.configure(algo.default_config()), known.preset)
+    if "--risk" not in argv and not known.preset and hasattr(config, "risk"):
+        config = dataclasses.replace(config, risk="cvar:0.1")  # the front door is risk-averse
+    run_defaults = RunArgs(**dict(task.run_overrides, algo=algo.name, dataset=task.name,
+                                  preset=tuple(known.preset)))
+
+    fields = [
+        ("run", Annotated[RunArgs, tyro.conf.OmitArgPrefixes],
+         dataclasses.field(default_factory=lambda: run_defaults)),
+        ("config", Annotated[algo.config_cls, tyro.conf.OmitArgPrefixes],
+         dataclasses.field(default_factory=lambda: config)),
+    ]
+    command = dataclasses.make_dataclass("TrainCommand", fields)
+    parsed = tyro.cli(command, args=argv, prog="mqncqr train",
+                      description=f"Train {algo.name}: {algo.description}.")
+    run, config = parsed.run, parsed.config
+    run.validate()
+    config.validate()
+    dataset = task.make_dataset(run.dataset_size or task.default_size, run.dataset_seed)
+    risk = getattr(config, "risk", "neutral").replace(":", "")
+    out = Path(run.out) if run.out else Path("runs") / (
+        f"{run.dataset}-{algo.name}-{risk}-seed{run.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
+    _, summary = train(algo, config, run, dataset, task, out)
+    final = summary["final"]
+    print(f"{algo.name} on {run.dataset} ({config.risk if hasattr(config, 'risk') else ''}), "
+          f"{run.steps} updates in {summary['train_time_s']:.1f} s "
+          f"({summary['updates_per_s']:.0f} updates/s)")
+    print(f"  {final['episodes']} episodes: mean {final['mean_return']:.3f}, "
+          f"worst-0.1 {final['worst_0.1_return']:.3f}, "
+          f"violation ratio {final['violation_ratio']:.3f}")
+    print(f"  run directory: {out}")
+    return 0
+
+
+def cmd_presets(argv: list[str]) -> int:
+    from mqncqr.algos.presets import PRESETS
+
+    if argv:
+        raise CliError("`mqncqr presets` takes no arguments")
+    for name, overrides in PRESETS.items():
+        print(f"{name:32s} " + ", ".join(f"{k}={v}" for k, v in overrides.items()))
+    return 0
+
+
+COMMANDS = {"train": cmd_train, "presets": cmd_presets}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE)
+        return 0
+    command, rest = argv[0], argv[1:]
+    if command not in COMMANDS:
+        return _fail(f"unknown command {command!r}; choose one of {', '.join(COMMANDS)}")
+    try:
+        return COMMANDS[command](rest)
+    except (CliError, DatasetError, ValueError, FileNotFoundError, PermissionError) as err:
+        return _fail(str(err))
+    except KeyboardInterrupt:
+        print("mqncqr: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,67 @@
+"""Losses: the quantile Huber TD loss (SPEC 2.3) and the conservative penalties (SPEC 2.4).
+
+Small pure functions of arrays; the algorithm modules decide what to feed them.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def huber(delta, kappa: float = 1.0):
+    """L_kappa(delta) of eq. 19: quadratic within kappa, linear outside."""
+    abs_delta = jnp.abs(delta)
+    return jnp.where(abs_delta <= kappa, 0.5 * delta**2, kappa * (abs_delta - 0.5 * kappa))
+
+
+def quantile_huber_loss(z_pred, tau_pred, z_target, target_weights, kappa: float = 1.0):
+    """Eq. 18-20: mean over batch and i of sum_j w'_j |tau_i - 1{delta_ij < 0}| L(delta_ij)/kappa.
+
+    z_pred, tau_pred: [B, N]; z_target, target_weights: [B, N'] (weights sum to one).
+    delta_ij = y_j - Z_i. The target is treated as a constant.
+    """
+    z_target = jax.lax.stop_gradient(z_target)
+    delta = z_target[:, None, :] - z_pred[:, :, None]  # [B, N, N']
+    indicator = (delta < 0).astype(z_pred.dtype)  # [B, N, N']
+    rho = jnp.abs(tau_pred[:, :, None] - indicator) * huber(delta, kappa) / kappa  # [B, N, N']
+    per_i = jnp.sum(rho * target_weights[:, None, :], axis=-1)  # [B, N]
+    return jnp.mean(per_i)
+
+
+def cql_gap(z_ood, log_q, z_data):
+    """CQL(H) gap of SPEC 2.4 for one critic.
+
+    z_ood: [B, M] Z at tau_c for M sampled actions; log_q: [B, M] their log-densities (detached);
+    z_data: [B, N] Z of the dataset action at the prediction fractions.
+    gap = E_s[logsumexp_m (z_ood - log_q)] - E_{(s,a)~D}[mean_i z_data].
+    """
+    ood = jax.nn.logsumexp(z_ood - jax.lax.stop_gradient(log_q), axis=-1)  # [B]
+    return jnp.mean(ood) - jnp.mean(z_data)
+
+
+def lagrange_alpha(log_alpha_prime, max_value: float = 1e6):
+    """alpha' = clip(exp(log alpha'), 0, 1e6)."""
+    return jnp.clip(jnp.exp(log_alpha_prime), 0.0, max_value)
+
+
+def lagrange_loss(log_alpha_prime, gaps, weight: float, threshold: float):
+    """Loss minimised in log alpha': -alpha' * mean_k(w * gap_k - threshold).
+
+    gaps: [E] values only; the gradient never runs through the critics.
+    Minimising it raises alpha' while w * gap exceeds the threshold and lowers it otherwise.
+    """
+    excess = weight * jax.lax.stop_gradient(gaps) - threshold  # [E]
+    return -lagrange_alpha(log_alpha_prime) * jnp.mean(excess)
+
+
+def conservative_term(gaps, log_alpha_prime, weight: float, threshold: float):
+    """The critic's penalty term summed over the ensemble. gaps: [E] (differentiable).
+
+    Without Lagrange (threshold <= 0): sum_k w * gap_k.
+    With it: sum_k alpha' (w * gap_k - threshold), alpha' held constant.
+    """
+    if threshold > 0:
+        alpha_prime = jax.lax.stop_gradient(lagrange_alpha(log_alpha_prime))
+        return jnp.sum(alpha_prime * (weight * gaps - threshold))
+    return jnp.sum(weight * gaps)

@@ -1,0 +1,224 @@
+"""Networks: the IQN and MQN critics and the tanh-Gaussian actor (SPEC 2.2, 2.5).
+
+Networks are built from shapes only. Every critic evaluates a *sorted* set of fractions per
+input; reading quantiles anywhere else (single fractions, sets on (0, eta)) goes through
+:meth:`Critic.quantiles`, which knows what each gap weighting allows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from mqncqr.fractions import Fractions
+
+ANCHORS = ("bottom", "median")
+GAP_WEIGHTS = ("count", "width")
+NONNEGS = ("relu", "softplus")
+
+
+class QuantileTrunk(nn.Module):
+    """psi(s,a) * phi(tau) -> h -> out, the shared body of IQN and MQN (released code)."""
+
+    hidden: int = 256
+    embed_dim: int = 64
+
+    @nn.compact
+    def __call__(self, obs, act, tau):  # obs [..., S], act [..., A], tau [..., N]
+        x = jnp.concatenate([obs, act], axis=-1)  # [..., S+A]
+        psi = nn.relu(nn.LayerNorm()(nn.Dense(self.hidden)(x)))  # [..., H]
+        i = jnp.arange(1, self.embed_dim + 1, dtype=tau.dtype)  # [E]
+        cos = jnp.cos(math.pi * i * tau[..., None])  # [..., N, E]
+        phi = nn.sigmoid(nn.LayerNorm()(nn.Dense(self.hidden)(cos)))  # [..., N, H]
+        h = nn.relu(nn.LayerNorm()(nn.Dense(self.hidden)(psi[..., None, :] * phi)))  # [..., N, H]
+        return nn.Dense(1)(h)[..., 0]  # [..., N]
+
+
+class IQNCritic(nn.Module):
+    """Ordinary implicit quantile network: Z(s,a,tau) = out(s,a,tau); may cross."""
+
+    hidden: int = 256
+    embed_dim: int = 64
+
+    @nn.compact
+    def __call__(self, obs, act, tau):  # -> [..., N]
+        return QuantileTrunk(self.hidden, self.embed_dim)(obs, act, tau)
+
+
+def mqn_offsets(gaps, tau, anchor: str, gap_weight: str, gap_scale: float):
+    """Turn non-negative gaps into offsets from the base (the triangular matrix of eq. 13).
+
+    gaps, tau: [..., N] with tau sorted. Returns offsets [..., N], non-decreasing along N.
+    `bottom`: offset_k = sum_{j<=k} c_j g_j. `median`: sums from 0.5 outwards, positive above
+    and negative below. A cumulative sum is the triangular matrix product at O(N) cost.
+    """
+    n = tau.shape[-1]
+    if gap_weight not in GAP_WEIGHTS:
+        raise ValueError(f"unknown gap_weight {gap_weight!r}; choose one of {GAP_WEIGHTS}")
+    if anchor == "bottom":
+        if gap_weight == "count":
+            c = jnp.full_like(tau, 1.0 / (10 * n))
+        else:
+            prev = jnp.concatenate([jnp.zeros_like(tau[..., :1]), tau[..., :-1]], axis=-1)
+            c = gap_scale * (tau - prev)  # [..., N] first difference from the anchor 0
+        return jnp.cumsum(c * gaps, axis=-1)
+    if anchor == "median":
+        up = tau >= 0.5  # [..., N]
+        if gap_weight == "count":
+            c_up = c_down = jnp.full_like(tau, 1.0 / (10 * n))
+        else:
+            prev = jnp.concatenate([jnp.full_like(tau[..., :1], 0.5), tau[..., :-1]], axis=-1)
+            nxt = jnp.concatenate([tau[..., 1:], jnp.full_like(tau[..., :1], 0.5)], axis=-1)
+            c_up = gap_scale * (tau - jnp.maximum(prev, 0.5))  # right Riemann sum above 0.5
+            c_down = gap_scale * (jnp.minimum(nxt, 0.5) - tau)  # left Riemann sum below 0.5
+        above = jnp.cumsum(jnp.where(up, c_up * gaps, 0.0), axis=-1)
+        below = jnp.flip(jnp.cumsum(jnp.flip(jnp.where(up, 0.0, c_down * gaps), -1), -1), -1)
+        return above - below
+    raise ValueError(f"unknown anchor {anchor!r}; choose one of {ANCHORS}")
+
+
+class MQNCritic(nn.Module):
+    """Monotonic quantile network: Z = b(s,a) + offsets of non-negative gaps (eq. 12-13)."""
+
+    hidden: int = 256
+    embed_dim: int = 64
+    anchor: str = "median"
+    gap_weight: str = "width"
+    gap_scale: float = 32.0
+    nonneg: str = "softplus"
+
+    @nn.compact
+    def __call__(self, obs, act, tau):  # obs [..., S], act [..., A], tau [..., N] sorted
+        raw = QuantileTrunk(self.hidden, self.embed_dim)(obs, act, tau)  # [..., N]
+        if self.nonneg == "relu":
+            gaps = nn.relu(raw)
+        elif self.nonneg == "softplus":
+            gaps = nn.softplus(raw)
+        else:
+            raise ValueError(f"unknown nonneg {self.nonneg!r}; choose one of {NONNEGS}")
+        x = jnp.concatenate([obs, act], axis=-1)
+        base = nn.Dense(1)(nn.relu(nn.LayerNorm()(nn.Dense(self.hidden)(x))))  # [..., 1]
+        return base + mqn_offsets(gaps, tau, self.anchor, self.gap_weight, self.gap_scale)
+
+
+def _grid_union(tau, anchor_tau: float, grid_size: int):
+    """Sorted union of query fractions with grid_size - 1 points between anchor and queries.
+
+    tau: [..., K] sorted. Returns (union [..., K + G - 1], positions of the queries [..., K]).
+    """
+    lo = jnp.minimum(tau[..., :1], anchor_tau)  # [..., 1]
+    hi = jnp.maximum(tau[..., -1:], anchor_tau)  # [..., 1]
+    m = jnp.arange(1, grid_size, dtype=tau.dtype) / grid_size  # [G-1]
+    grid = lo + (hi - lo) * m  # [..., G-1]
+    union = jnp.concatenate([tau, grid], axis=-1)  # [..., K+G-1]
+    order = jnp.argsort(union, axis=-1, stable=True)
+    rank = jnp.argsort(order, axis=-1, stable=True)  # where each element landed
+    return jnp.take_along_axis(union, order, axis=-1), rank[..., : tau.shape[-1]]
+
+
+@dataclasses.dataclass(frozen=True)
+class Critic:
+    """A critic module plus the rules for reading it; params may carry a leading ensemble axis.
+
+    kind: `mqn` or `iqn`. `grid_size` is the number of quadrature cells used to read an MQN
+    with `width` weighting at fractions that do not cover (0, 1).
+    """
+
+    kind: str = "mqn"
+    hidden: int = 256
+    embed_dim: int = 64
+    anchor: str = "median"
+    gap_weight: str = "width"
+    gap_scale: float = 32.0
+    nonneg: str = "softplus"
+    grid_size: int = 8
+
+    @property
+    def module(self) -> nn.Module:
+        if self.kind == "iqn":
+            return IQNCritic(self.hidden, self.embed_dim)
+        if self.kind == "mqn":
+            return MQNCritic(
+                self.hidden, self.embed_dim, self.anchor, self.gap_weight, self.gap_scale,
+                self.nonneg,
+            )
+        raise ValueError(f"unknown critic kind {self.kind!r}; choose 'mqn' or 'iqn'")
+
+    def init(self, key, obs_dim: int, act_dim: int, ensemble: int = 2):
+        """Parameters stacked on a leading ensemble axis (twin critics by default)."""
+        obs, act, tau = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)), jnp.full((1, 4), 0.5)
+        keys = jax.random.split(key, ensemble)
+        return jax.vmap(lambda k: self.module.init(k, obs, act, tau))(keys)
+
+    def evaluate_sorted(self, params, obs, act, tau):
+        """Raw evaluation on a sorted set, for one parameter set. -> [..., N]."""
+        return self.module.apply(params, obs, act, tau)
+
+    def quantiles(self, params, obs, act, fractions: Fractions):
+        """Z at `fractions` for every member of the ensemble. -> [E, ..., N].
+
+        Under `count` the set must cover (0, 1) (a quantile depends on its index in it).
+        Under `width` a partial set is read through a small grid between the anchor and it.
+        """
+        tau = fractions.tau
+        lead = jnp.broadcast_shapes(obs.shape[:-1], act.shape[:-1], tau.shape[:-1])
+        obs = jnp.broadcast_to(obs, lead + obs.shape[-1:])
+        act = jnp.broadcast_to(act, lead + act.shape[-1:])
+        tau = jnp.broadcast_to(tau, lead + tau.shape[-1:])
+        gather = None
+        if self.kind == "mqn" and not fractions.full:
+            if self.gap_weight == "count":
+                raise ValueError(
+                    "an MQN with gap_weight='count' can only be read inside a full sorted set "
+                    "of fractions on (0, 1); use gap_weight='width' to read partial sets"
+                )
+            tau, gather = _grid_union(tau, 0.5 if self.anchor == "median" else 0.0,
+                                      self.grid_size)
+        z = jax.vmap(self.evaluate_sorted, in_axes=(0, None, None, None))(params, obs, act, tau)
+        if gather is not None:
+            z = jnp.take_along_axis(z, jnp.broadcast_to(gather, z.shape[:1] + gather.shape), -1)
+        return z
+
+
+RELEASED_CRITIC = dict(anchor="bottom", gap_weight="count", nonneg="relu")
+
+
+class TanhGaussianActor(nn.Module):
+    """Two hidden ReLU layers, mean and log-std heads; log-std clipped to [-20, 2]."""
+
+    act_dim: int
+    hidden: int = 256
+
+    @nn.compact
+    def __call__(self, obs):  # obs [..., S]
+        h = nn.relu(nn.Dense(self.hidden)(obs))
+        h = nn.relu(nn.Dense(self.hidden)(h))
+        mean = nn.Dense(self.act_dim)(h)  # [..., A]
+        log_std = jnp.clip(nn.Dense(self.act_dim)(h), -20.0, 2.0)  # [..., A]
+        return mean, log_std
+
+
+def tanh_gaussian_sample(key, mean, log_std, num: int | None = None):
+    """Reparameterised a = tanh(mean + std * eps) and log pi(a), with the tanh correction.
+
+    mean, log_std: [..., A]. With `num`, draws that many actions per input.
+    Returns action [..., (num,) A], log_prob [..., (num,)].
+    """
+    if num is not None:
+        shape = mean.shape[:-1] + (num, mean.shape[-1])
+        mean = jnp.broadcast_to(mean[..., None, :], shape)  # [..., M, A]
+        log_std = jnp.broadcast_to(log_std[..., None, :], shape)
+    u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    return jnp.tanh(u), tanh_gaussian_log_prob(u, mean, log_std)
+
+
+def tanh_gaussian_log_prob(u, mean, log_std):
+    """log pi(tanh(u)) for pre-tanh sample u. -> [...]"""
+    gauss = -0.5 * ((u - mean) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+    # log(1 - tanh(u)^2) written stably as 2 (log 2 - u - softplus(-2u))
+    log_det = 2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u))
+    return jnp.sum(gauss - log_det, axis=-1)
