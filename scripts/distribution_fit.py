@@ -198,56 +198,96 @@ def verdict(results: dict) -> str:
     done = {n: r for n, r in results.items() if r["seeds"]}
     if not done:
         return "No fit has finished yet."
-    mean = {n: {k: summarize([s[k] for s in r["seeds"]])[0] for k in ("cvar_risky", "z_low_risky",
-                                                                      "mae_risky", "mae_safe")}
-            for n, r in done.items()}
+    target = true_cvar(2, ETA)
+
+    def per_seed(name, key):
+        return np.asarray([s[key] for s in done[name]["seeds"]], np.float64)
+
+    def tail_err(name):  # error of the fixed-fraction tail mean, the probe's "lowest fractions"
+        return np.abs(per_seed(name, "z_low_risky") - target)
+
+    def spread(values):
+        return float(np.std(values, ddof=1)) if values.size > 1 else 0.0
+
+    mean = {n: {k: float(per_seed(n, k).mean()) for k in
+                ("cvar_risky", "z_low_risky", "mae_risky", "mae_safe", "crossing")}
+            for n in done}
     parts = []
-    probe = [f"`{n}` (SPEC: {SPEC_PROBE[n]}; here Z(tau<0.1) {mean[n]['z_low_risky']:.2f}, "
-             f"CVaR_0.1 {mean[n]['cvar_risky']:.2f}, MAE risky {mean[n]['mae_risky']:.2f})"
+    probe = [f"`{n}` (SPEC: {SPEC_PROBE[n]}; here the fixed fractions below 0.1 average "
+             f"{mean[n]['z_low_risky']:.2f}, MAE risky {mean[n]['mae_risky']:.2f})"
              for n in SPEC_PROBE if n in mean]
     parts.append("SPEC 2.2's probe against this measurement: " + "; ".join(probe) + ".")
     parts.append(
         "The probe regressed path 2 alone; here one critic is fitted on both paths at once "
-        "(the dataset's uniform actions), and its CVaR_0.1 is read through "
-        "`risk.estimate_risk` (a full `iqn` set with cells below 0.1 for `count`, 32 fractions "
-        "on (0, 0.1) otherwise), so the numbers are comparable but not identical.")
-    by_cvar = sorted(mean, key=lambda n: abs(mean[n]["cvar_risky"] - true_cvar(2, ETA)))
-    by_mae = sorted(mean, key=lambda n: mean[n]["mae_risky"] + mean[n]["mae_safe"])
-    mqn = [n for n in mean if n.startswith("mqn")]
-    best_mqn_cvar = min(mqn, key=by_cvar.index) if mqn else None
-    best_mqn_mae = min(mqn, key=by_mae.index) if mqn else None
-    parts.append(f"Closest CVaR_0.1 to -20 overall: `{by_cvar[0]}`; lowest MAE (risky + safe) "
-                 f"overall: `{by_mae[0]}`; among the MQNs: `{best_mqn_cvar}` and "
-                 f"`{best_mqn_mae}`.")
+        "(the dataset's uniform actions), so the numbers are comparable but not identical.")
+    mqn = [n for n in done if n.startswith("mqn")]
+    learns = [n for n in mqn if abs(mean[n]["z_low_risky"] - target) < 2.0]
+    if mqn:
+        parts.append(
+            f"MQNs whose tail (fixed fractions below 0.1) comes within 2 of -20: "
+            f"{', '.join(f'`{n}`' for n in learns) or 'none'}; "
+            f"{'every other' if learns else 'every'} MQN stays between "
+            f"{min(mean[n]['z_low_risky'] for n in mqn if n not in learns):.1f} and "
+            f"{max(mean[n]['z_low_risky'] for n in mqn if n not in learns):.1f}, i.e. near the "
+            f"-3 body, and would let a CVaR_0.1 actor take the risky path."
+            if len(learns) < len(mqn) else
+            "Every MQN's tail comes within 2 of -20.")
     default = "mqn-median-width-softplus"
-    if default in mean and mqn:
-        d = done[default]["seeds"]
-        d_err = [abs(s["cvar_risky"] - true_cvar(2, ETA)) for s in d]
-        rivals = []
-        for n in mqn:
-            if n == default:
-                continue
-            err = [abs(s["cvar_risky"] - true_cvar(2, ETA)) for s in done[n]["seeds"]]
-            gap = np.mean(err) - np.mean(d_err)
-            spread = (np.std(err, ddof=1) + np.std(d_err, ddof=1)
-                      if len(err) > 1 and len(d_err) > 1 else 0.0)
-            if gap < spread:  # another MQN is as good or better, within the seed spread
-                rivals.append(n)
-        if best_mqn_cvar == default and best_mqn_mae == default and not rivals:
+    if default in done and len(mqn) > 1:
+        criteria = {"tail": tail_err, "MAE": lambda m: per_seed(m, "mae_risky")}
+
+        def compare(name, err):  # +1: default better by more than the spread, -1: worse, 0: tie
+            gap = err(name).mean() - err(default).mean()
+            margin = spread(err(name)) + spread(err(default))
+            return 1 if gap > margin else -1 if gap < -margin else 0
+
+        status = {n: {c: compare(n, f) for c, f in criteria.items()} for n in mqn if n != default}
+        beaten = [n for n, st in status.items() if all(v == 1 for v in st.values())]
+        better = [n for n, st in status.items() if any(v == -1 for v in st.values())]
+        tied = [n for n in status if n not in beaten and n not in better]
+        if better:
+            parts.append(
+                "The project default (`median` + `width` + softplus) is NOT confirmed as the best "
+                "MQN: " + ", ".join(
+                    f"`{n}` beats it on {' and '.join(c for c, v in status[n].items() if v == -1)}"
+                    for n in better) + " by more than the seed spread.")
+        elif not tied:
             parts.append("The project default (`median` + `width` + softplus) is confirmed as "
-                         "the best MQN on both the tail (CVaR_0.1) and the whole quantile "
-                         "function, by more than the seed spread.")
-        elif best_mqn_cvar == default or best_mqn_mae == default:
-            parts.append("The project default (`median` + `width` + softplus) is among the best "
-                         "MQNs but not clearly the single best: "
-                         + (f"{', '.join(f'`{r}`' for r in rivals)} come within the seed spread "
-                            "on the CVaR_0.1 error" if rivals else
-                            f"it is first on one criterion only (CVaR `{best_mqn_cvar}`, "
-                            f"MAE `{best_mqn_mae}`)") + ".")
+                         "the best MQN: it beats every other one on both the tail and the MAE by "
+                         "more than the seed spread.")
         else:
-            parts.append(f"The project default (`median` + `width` + softplus) is NOT the best "
-                         f"MQN here: `{best_mqn_cvar}` fits the tail better and "
-                         f"`{best_mqn_mae}` the whole quantile function.")
+            parts.append(
+                f"The project default (`median` + `width` + softplus) is confirmed as a best "
+                f"MQN, though not as the unique best: it beats {len(beaten)} of the "
+                f"{len(status)} other MQNs on both the tail and the MAE by more than the seed "
+                f"spread, and no MQN beats it, but "
+                + ", ".join(f"`{n}` ties with it on "
+                            + " and ".join(c for c, v in status[n].items() if v == 0)
+                            for n in tied)
+                + " within the seed spread, which this measurement does not separate.")
+    if "iqn" in mean and default in mean and mean["iqn"]["mae_risky"] < mean[default]["mae_risky"]:
+        lowest = float(np.mean([s["quantiles_risky"][0] for s in done[default]["seeds"]]))
+        shape = (f"; the default's lowest fixed fraction reads {lowest:.2f}: it smooths the "
+                 f"step at 0.1 and overshoots below it" if lowest < target - 0.5 else "")
+        parts.append(
+            f"The IQN fits this one-step task better than the default MQN (MAE risky "
+            f"{mean['iqn']['mae_risky']:.2f} vs {mean[default]['mae_risky']:.2f}{shape}), at "
+            f"the price of a crossing ratio of {mean['iqn']['crossing']:.2f} on the fixed "
+            f"fractions over the dataset (the true quantile functions are flat almost "
+            f"everywhere, so its small wiggles count); every MQN reads "
+            f"{max(mean[n]['crossing'] for n in mqn):.3f}.")
+    off = [n for n in done if abs(mean[n]["cvar_risky"] - mean[n]["z_low_risky"]) > 1.0]
+    if off:
+        parts.append(
+            "Caution on the CVaR_0.1 column: for "
+            + ", ".join(f"`{n}` ({mean[n]['cvar_risky']:.2f} vs {mean[n]['z_low_risky']:.2f})"
+                        for n in off)
+            + " the CVaR read by `risk.estimate_risk` (32 fractions on (0, 0.1), joined to the "
+              "grid of `grid_size` cells up to the anchor) differs from the mean of the fixed "
+              "fractions below 0.1 by more than 1. A `width` MQN's quantiles are Riemann sums "
+              "and it was trained only through sums over 32 cells, so what it reads depends on "
+              "the resolution of the set it is read in; treat its CVaR_0.1 as known to about "
+              "that difference, not to two decimals.")
     return " ".join(parts)
 
 
@@ -268,14 +308,17 @@ def write_outputs(out: Path, meta: dict, results: dict) -> None:
         f"reward (one step, terminal). Evaluated at the start state: risky path a = "
         f"{RISKY_ACTION}, safe path a = {SAFE_ACTION} (and means over a in {list(RISKY_ACTIONS)} "
         f"/ {list(SAFE_ACTIONS)}); quantiles at the {meta['n_quantiles']} fixed fractions "
-        f"(i + 0.5)/N against `true_quantile`; CVaR_0.1 with `risk.estimate_risk`, mean of "
+        f"(i + 0.5)/N against `true_quantile`; Z(tau<0.1) is the mean of the fixed fractions "
+        f"below 0.1; CVaR_0.1 with `risk.estimate_risk`, mean of "
         f"{meta['eval_batch']} draws of {meta['n_quantiles']} fractions; crossing ratio on the "
         f"fixed fractions over all dataset (s, a). Mean ± sample std over seeds. "
         f"Wall time per fit excludes compilation (one compile per config, listed in the JSON). "
         f"Host: {meta['host']} (1-min load average {meta['load_avg_at_start'][0]} at the "
         f"start: the timings are from a shared machine).",
         "",
-        f"Fits finished: {finished} of {total}." + ("" if finished == total else " (partial run)"),
+        f"Fits finished: {finished} of {total}." + (
+            f" Total wall time {meta['total_s'] / 60:.0f} min." if "total_s" in meta
+            else " (partial run)"),
         "",
         table(results, MAIN_COLUMNS),
         "",

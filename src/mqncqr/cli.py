@@ -21,6 +21,7 @@ USAGE = """usage: mqncqr COMMAND [options]
 commands:
   train      train an algorithm on a dataset (no arguments: the built-in default)
   presets    list the named hyperparameter presets
+  bench      throughput of the training step (updates/s, GFLOP/s)
 Run `mqncqr COMMAND --help` for the options of a command."""
 
 
@@ -92,7 +93,41 @@ def cmd_presets(argv: list[str]) -> int:
     return 0
 
 
-COMMANDS = {"train": cmd_train, "presets": cmd_presets}
+def cmd_bench(argv: list[str]) -> int:
+    from mqncqr import bench
+    from mqncqr.io import write_json_atomic
+
+    parser = argparse.ArgumentParser(prog="mqncqr bench",
+                                     description="Throughput of the training step.")
+    parser.add_argument("--json", help="also write the results to this JSON file")
+    parser.add_argument("--cases", nargs="*", default=list(bench.CASES),
+                        help=f"cases to run (default: all of {', '.join(bench.CASES)})")
+    parser.add_argument("--scan-steps", type=int, default=10, help="updates per compiled call")
+    parser.add_argument("--repeats", type=int, default=3, help="timed calls per case")
+    args = parser.parse_args(argv)
+    unknown = [c for c in args.cases if c not in bench.CASES]
+    if unknown:
+        raise CliError(f"unknown bench case(s) {unknown}; choose from {list(bench.CASES)}")
+    if args.scan_steps < 1 or args.repeats < 1:
+        raise CliError("--scan-steps and --repeats must be positive")
+    ceiling = bench.matmul_ceiling()
+    print(f"fp32 matmul ceiling: {ceiling:.1f} GFLOP/s")
+    results = []
+    for name in args.cases:
+        row = bench.bench_case(name, bench.CASES[name], args.scan_steps, args.repeats)
+        results.append(row)
+        gf = row["gflop_per_update"]
+        share = "" if gf is None else (f", {gf:.2f} GFLOP/update, {row['achieved_gflops']:.1f}"
+                                       f" GFLOP/s = {row['achieved_gflops'] / ceiling:.0%} of "
+                                       "ceiling")
+        print(f"{name:22s} {row['updates_per_s']:8.2f} updates/s{share}")
+    if args.json:
+        write_json_atomic(args.json, {"machine": dict(bench.machine(), ceiling_gflops=ceiling),
+                                      "results": results})
+    return 0
+
+
+COMMANDS = {"train": cmd_train, "presets": cmd_presets, "bench": cmd_bench}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -40,8 +40,11 @@ def _two_paths(length: int) -> Task:
     # conservative penalty to correct, and measured on this task the `cql` penalty (even at
     # w = 1 with a quickly decaying Lagrange multiplier) collapses the learned lower tail
     # (Z_low -12 -> -4.4 in 3000 updates), so the task's default is no penalty.
+    # A `width` MQN is read at the resolution it was trained at (N = N' = K): at the step of
+    # the risky path, reading the actor's risk with K = 16 instead of 32 moved the risky
+    # path's mean from -4.7 to -5.1 and made the neutral policy choose the safe path.
     config = (("hidden", 64), ("actor_hidden", 64), ("n_quantiles", 32),
-              ("n_target_quantiles", 16), ("n_risk_quantiles", 16), ("batch_size", 256),
+              ("n_target_quantiles", 32), ("n_risk_quantiles", 32), ("batch_size", 256),
               ("penalty", "none"), ("num_penalty_actions", 2), ("grid_size", 4),
               ("min_z_weight", 1.0), ("lagrange_lr", 1e-2), ("actor_lr", 3e-4))
     run = (("steps", 3000), ("eval_every", 1000), ("eval_episodes", 100),

@@ -1,0 +1,5 @@
+import sys
+
+from mqncqr.cli import main
+
+sys.exit(main())

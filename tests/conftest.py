@@ -1,0 +1,56 @@
+"""Shared tiny critics for the unit tests.
+
+Compiling is the slow part of these tests on a CPU, so parameters are made once per session:
+the MQN ones from the parameter shapes (no compilation) with NumPy draws of the usual scale,
+the IQN ones by the library's own initialiser (the crossing test is about that initialisation).
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from mqncqr.networks import Critic
+
+HIDDEN, EMBED = 16, 8
+OBS_DIM, ACT_DIM = 3, 2
+
+
+def tiny_critic(**kw) -> Critic:
+    return Critic(**{"hidden": HIDDEN, "embed_dim": EMBED, **kw})
+
+
+def random_params(critic: Critic, seed: int, ensemble: int = 2):
+    """A random parameter tree for `critic` without compiling its initialiser.
+
+    Kernels ~ N(0, 1/fan_in) (LeCun scale, as flax's default), biases ~ N(0, 0.1^2),
+    LayerNorm scales ~ 1 + N(0, 0.1^2).
+    """
+    shapes = jax.eval_shape(lambda k: critic.init(k, OBS_DIM, ACT_DIM, ensemble),
+                            jax.random.PRNGKey(0))
+    rng = np.random.default_rng(seed)
+
+    def leaf(path, spec):
+        name = path[-1].key
+        noise = rng.standard_normal(spec.shape).astype(np.float32)
+        if name == "kernel":
+            return noise / np.sqrt(spec.shape[-2]).astype(np.float32)
+        if name == "scale":
+            return 1.0 + 0.1 * noise
+        return 0.1 * noise
+
+    return jax.tree_util.tree_map_with_path(leaf, shapes)
+
+
+@pytest.fixture(scope="session")
+def mqn_params():
+    """Twin MQN parameters. The tree does not depend on anchor / gap_weight / nonneg."""
+    return random_params(tiny_critic(), seed=0)
+
+
+@pytest.fixture(scope="session")
+def iqn_params():
+    """Twin IQN parameters from Critic.init (a cheap-to-compile key implementation)."""
+    key = jax.random.key(1, impl="unsafe_rbg")
+    return jax.jit(lambda k: tiny_critic(kind="iqn").init(k, OBS_DIM, ACT_DIM))(key)

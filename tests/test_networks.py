@@ -1,0 +1,398 @@
+"""Critics and actor of SPEC 2.2 / 2.5: non-crossing, the triangular sums, reading fractions."""
+
+from __future__ import annotations
+
+import functools
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import ACT_DIM as ACT
+from conftest import OBS_DIM as OBS
+from conftest import random_params, tiny_critic
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+from scipy.stats import norm
+
+from mqncqr.diagnostics import crossing_ratio
+from mqncqr.fractions import Fractions, fixed_fractions, sample_fractions, scale_fractions
+from mqncqr.networks import (
+    ANCHORS,
+    GAP_WEIGHTS,
+    NONNEGS,
+    Critic,
+    TanhGaussianActor,
+    mqn_offsets,
+    tanh_gaussian_log_prob,
+    tanh_gaussian_sample,
+)
+
+B, N = 32, 32
+C = 32.0
+COMBOS = list(itertools.product(ANCHORS, GAP_WEIGHTS, NONNEGS))
+SEEDS = st.integers(0, 2**31 - 1)
+
+
+def _critic(**kw) -> Critic:
+    return tiny_critic(**{"gap_scale": C, **kw})
+
+
+def _one(params):
+    """The first member of a twin parameter tree, keeping the ensemble axis."""
+    return jax.tree.map(lambda p: p[:1], params)
+
+
+def _perturb(params, rng, scale):
+    return jax.tree.map(
+        lambda p: p + scale * rng.standard_normal(p.shape).astype(np.float32), params)
+
+
+@jax.jit
+def _read_all_combos(params, obs, act, tau):
+    """Z of every MQN configuration on a full sorted set and (width) as a partial set.
+
+    One compiled program for all eight configurations (compiling is the slow part).
+    """
+    out = {}
+    ones = jnp.ones_like(tau)
+    for combo in COMBOS:
+        critic = _critic(kind="mqn", anchor=combo[0], gap_weight=combo[1], nonneg=combo[2])
+        out[combo, "full"] = critic.quantiles(params, obs, act, Fractions(tau, ones, True))
+        if combo[1] == "width":
+            out[combo, "partial"] = critic.quantiles(params, obs, act,
+                                                     Fractions(tau, ones, False))
+    return out
+
+
+def _draw_fractions(data, kind, seed):
+    if kind == "arbitrary":
+        raw = data.draw(hnp.arrays(np.float64, (B, N), elements=st.one_of(
+            st.floats(0.0, 1.0), st.sampled_from([0.0, 0.5, 1e-7, 1.0 - 1e-7]))))
+        return np.sort(raw.astype(np.float32), axis=-1)
+    key = jax.random.key(seed, impl="unsafe_rbg")  # cheap to compile; any key will do
+    return np.asarray(sample_fractions(kind, key, B, N).tau)
+
+
+# ---------------------------------------------------------------------------------------------
+# 1. non-crossing for every parameter value and input
+# ---------------------------------------------------------------------------------------------
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    seed=SEEDS,
+    scale=st.one_of(st.sampled_from([0.0, 1.0, 10.0, 100.0]), st.floats(0.0, 50.0)),
+    input_scale=st.sampled_from([0.1, 1.0, 100.0]),
+    kind=st.sampled_from(["iqn", "uniform", "fixed", "arbitrary"]),
+    data=st.data(),
+)
+def test_mqn_is_non_decreasing_for_any_params_and_inputs(mqn_params, seed, scale, input_scale,
+                                                         kind, data):
+    rng = np.random.default_rng(seed)
+    params = _perturb(_one(mqn_params), rng, scale)
+    obs = (input_scale * rng.standard_normal((B, OBS))).astype(np.float32)
+    act = (input_scale * rng.standard_normal((B, ACT))).astype(np.float32)
+    tau = _draw_fractions(data, kind, seed)
+    readings = _read_all_combos(params, obs, act, tau)
+    assert len(readings) == 12
+    for name, z in readings.items():
+        z = np.asarray(z)
+        assert z.shape == (1, B, N)
+        assert np.all(np.isfinite(z)), name
+        assert np.all(z[..., 1:] >= z[..., :-1]), name  # NaN-safe: NaN fails the comparison
+        assert float(crossing_ratio(z)) == 0.0
+
+
+@jax.jit
+def _iqn_readings(params, obs, act):
+    critic = _critic(kind="iqn")
+    fixed = fixed_fractions(obs.shape[0], N)
+    lone = Fractions(fixed.tau[:, 3:4], fixed.widths[:, 3:4], full=False)
+    return critic.quantiles(params, obs, act, fixed), critic.quantiles(params, obs, act, lone)
+
+
+def test_iqn_crosses_at_random_init_but_mqn_never_does(mqn_params, iqn_params):
+    rng = np.random.default_rng(1)
+    obs = rng.standard_normal((B, OBS)).astype(np.float32)
+    act = rng.uniform(-1, 1, (B, ACT)).astype(np.float32)
+    z_iqn, z_lone = (np.asarray(z) for z in _iqn_readings(iqn_params, obs, act))
+    ratio = float(crossing_ratio(z_iqn))
+    # crossing_ratio is the share of adjacent decreasing pairs (NumPy reference)
+    assert ratio == pytest.approx(np.mean(z_iqn[..., 1:] < z_iqn[..., :-1]), abs=1e-6)
+    assert ratio > 0.0
+    # an IQN quantile is a function of tau alone: a lone fraction reads the same value
+    np.testing.assert_allclose(z_lone[..., 0], z_iqn[..., 3], rtol=1e-5, atol=1e-5)
+    fixed = np.asarray(fixed_fractions(B, N).tau)
+    for name, z in _read_all_combos(_one(mqn_params), obs, act, fixed).items():
+        assert float(crossing_ratio(z)) == 0.0, name
+
+
+@jax.jit
+def _all_offsets(gaps, tau):
+    return {(a, g): mqn_offsets(gaps, tau, a, g, C)
+            for a, g in itertools.product(ANCHORS, GAP_WEIGHTS)}
+
+
+@settings(max_examples=30, deadline=None)
+@given(n=st.sampled_from([1, 5, 12]), data=st.data())
+def test_mqn_offsets_non_decreasing_for_any_non_negative_gaps(n, data):
+    tau = np.sort(data.draw(hnp.arrays(np.float32, (2, n), elements=st.one_of(
+        st.floats(0.0, 1.0, width=32), st.just(np.float32(0.5))))), axis=-1)
+    gaps = data.draw(hnp.arrays(np.float32, (2, n), elements=st.one_of(
+        st.floats(0.0, 1e6, width=32), st.just(np.float32(0.0)))))
+    for name, off in _all_offsets(gaps, tau).items():
+        off = np.asarray(off)
+        assert np.all(np.isfinite(off))
+        assert np.all(off[..., 1:] >= off[..., :-1]), name
+
+
+# ---------------------------------------------------------------------------------------------
+# 3. mqn_offsets against explicit loops of the SPEC 2.2 formulas
+# ---------------------------------------------------------------------------------------------
+
+
+def _offsets_reference(gaps, tau, anchor, gap_weight, scale):
+    """SPEC 2.2 with loops, for one row of distinct sorted fractions (float64)."""
+    n = len(tau)
+    c = np.zeros(n)
+    for j in range(n):
+        if gap_weight == "count":
+            c[j] = 1.0 / (10 * n)
+        elif anchor == "bottom":  # first difference from the anchor 0
+            c[j] = scale * (tau[j] - (tau[j - 1] if j > 0 else 0.0))
+        elif tau[j] >= 0.5:  # median, above: spacing to the previous fraction, from 0.5
+            c[j] = scale * (tau[j] - max(tau[j - 1] if j > 0 else 0.5, 0.5))
+        else:  # median, below: spacing to the next fraction, up to 0.5
+            c[j] = scale * (min(tau[j + 1] if j < n - 1 else 0.5, 0.5) - tau[j])
+    out = np.zeros(n)
+    for k in range(n):
+        if anchor == "bottom":
+            out[k] = sum(c[j] * gaps[j] for j in range(n) if j <= k)
+        elif tau[k] >= 0.5:
+            out[k] = sum(c[j] * gaps[j] for j in range(n) if 0.5 <= tau[j] <= tau[k])
+        else:
+            out[k] = -sum(c[j] * gaps[j] for j in range(n) if tau[k] <= tau[j] < 0.5)
+    return out, c
+
+
+@settings(max_examples=30, deadline=None)
+@given(n=st.sampled_from([1, 5, 12]), data=st.data())
+def test_mqn_offsets_match_loop_reference(n, data):
+    lo, hi = float(np.float32(1e-4)), float(np.float32(1 - 1e-4))
+    tau = np.sort(data.draw(hnp.arrays(np.float32, (2, n), elements=st.one_of(
+        st.floats(lo, hi, width=32), st.just(np.float32(0.5))))), axis=-1)
+    assume(all(len(np.unique(row)) == n for row in tau))  # SPEC's sets assume distinct fractions
+    gaps = data.draw(hnp.arrays(np.float32, (2, n), elements=st.floats(0.0, 100.0, width=32)))
+    for (anchor, gap_weight), got in _all_offsets(gaps, tau).items():
+        got = np.asarray(got)
+        for b in range(2):
+            ref, c = _offsets_reference(gaps[b].astype(np.float64), tau[b].astype(np.float64),
+                                        anchor, gap_weight, C)
+            assert np.all(c >= 0)
+            tol = 1e-5 * (np.sum(c * gaps[b]) + 1.0)
+            np.testing.assert_allclose(got[b], ref, atol=tol, err_msg=f"{anchor} {gap_weight}")
+
+
+def test_width_offsets_are_riemann_sums_of_the_integral_from_the_anchor():
+    """gaps g_j = f(tau_j): offsets -> C * integral_{anchor}^{tau} f, error <= C h TV(f)."""
+    f = lambda u: 1.0 + np.sin(5.0 * u)  # noqa: E731, f >= 0
+    antiderivative = lambda u: u - np.cos(5.0 * u) / 5.0  # noqa: E731
+    total_variation = 5.0  # integral of |f'| over (0, 1) is below 5
+    errors = {}
+    for n in (12, 1024):
+        tau = np.sort(np.random.default_rng(n).uniform(size=(2, n)), -1).astype(np.float32)
+        h = np.max(np.diff(np.concatenate([np.zeros((2, 1)), tau, np.ones((2, 1))], -1)))
+        offsets = _all_offsets(f(tau).astype(np.float32), tau)
+        for anchor, start in (("bottom", 0.0), ("median", 0.5)):
+            off = np.asarray(offsets[anchor, "width"])
+            exact = C * (antiderivative(tau.astype(np.float64)) - antiderivative(start))
+            err = np.max(np.abs(off - exact))
+            assert err <= C * h * total_variation + 1e-4 * C, (anchor, n)
+            errors[anchor, n] = err
+    for anchor in ANCHORS:  # the quadrature converges as the set gets denser
+        assert errors[anchor, 1024] < errors[anchor, 12] / 10
+
+
+def test_count_offsets_depend_on_the_set_size():
+    """Under count each gap weighs 1/(10N), so a quantile depends on N: it needs a full set."""
+    tau = np.tile(np.linspace(0.05, 0.95, 12, dtype=np.float32), (2, 1))
+    for n in (5, 12):
+        off = np.asarray(_all_offsets(np.ones((2, n), np.float32), tau[:, :n])["bottom", "count"])
+        np.testing.assert_allclose(off[0], np.arange(1, n + 1) / (10 * n), rtol=1e-5)
+
+
+def test_unknown_options_raise():
+    tau = jnp.full((1, 3), 0.5)
+    with pytest.raises(ValueError):
+        mqn_offsets(tau, tau, "top", "width", C)
+    with pytest.raises(ValueError):
+        mqn_offsets(tau, tau, "median", "area", C)
+    with pytest.raises(ValueError):
+        _critic(kind="foo").module  # noqa: B018
+    with pytest.raises(ValueError):
+        jax.eval_shape(lambda k: _critic(nonneg="abs").init(k, OBS, ACT), jax.random.PRNGKey(0))
+
+
+# ---------------------------------------------------------------------------------------------
+# 2. width: Z at a fraction does not depend on the set it is read in
+# ---------------------------------------------------------------------------------------------
+
+_DENSE = 2048
+_IDX = np.array([10, 300, 1023, 1024, 1500, 2040])
+_T = ((_IDX + 0.5) / _DENSE).astype(np.float32)
+_GRIDS = (8, 64, 512)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _width_readings_jit(anchor, params, obs, act, other):
+    batch = obs.shape[0]
+    base = _critic(anchor=anchor)
+    out = {"dense": base.quantiles(params, obs, act, fixed_fractions(batch, _DENSE))[0],
+           "other": base.quantiles(params, obs, act,
+                                   Fractions(other, jnp.ones_like(other), True))[0]}
+    lone = jnp.broadcast_to(jnp.asarray(_T)[None, :, None], (batch, len(_T), 1))
+    together = jnp.broadcast_to(jnp.asarray(_T), (batch, len(_T)))
+    for grid in _GRIDS:  # each fraction alone, read through the grid from the anchor
+        critic = _critic(anchor=anchor, grid_size=grid)
+        out[f"lone{grid}"] = critic.quantiles(
+            params, obs[:, None], act[:, None], Fractions(lone, jnp.ones_like(lone), False))[0]
+    # all of them together as one partial set
+    out["together"] = _critic(anchor=anchor, grid_size=512).quantiles(
+        params, obs, act, Fractions(together, jnp.ones_like(together), False))[0]
+    return out
+
+
+@functools.cache
+def _width_readings(anchor):
+    rng = np.random.default_rng(5)
+    obs = rng.standard_normal((8, OBS)).astype(np.float32)
+    act = rng.uniform(-1, 1, (8, ACT)).astype(np.float32)
+    params = random_params(_critic(anchor=anchor), seed=11, ensemble=1)
+    # another full sorted set: random fractions plus the queries, same size as the dense set
+    other = np.sort(np.concatenate([rng.uniform(size=(8, _DENSE - len(_T))).astype(np.float32),
+                                    np.broadcast_to(_T, (8, len(_T)))], -1), -1)
+    out = {k: np.asarray(v) for k, v in _width_readings_jit(anchor, params, obs, act,
+                                                            other).items()}
+    pos = np.stack([np.searchsorted(row, _T) for row in other])
+    out["other"] = np.take_along_axis(out["other"], pos, -1)
+    for grid in _GRIDS:
+        out[f"lone{grid}"] = out[f"lone{grid}"][..., 0]
+    return out
+
+
+@pytest.mark.parametrize("anchor", ANCHORS)
+def test_width_quantile_is_independent_of_the_fraction_set(anchor):
+    r = _width_readings(anchor)
+    ref = r["dense"][:, _IDX]
+    spread = (r["dense"].max(-1) - r["dense"].min(-1))[:, None]  # quantile scale per input
+    assert np.all(spread > 1.0)  # not vacuous: the quantiles do vary with tau
+    for name in ("lone512", "together", "other"):
+        err = np.abs(r[name] - ref)
+        assert np.all(err <= 2e-3 * spread), (name, np.max(err / spread))
+
+
+@pytest.mark.parametrize("anchor", ANCHORS)
+def test_width_single_fraction_converges_with_the_grid(anchor):
+    r = _width_readings(anchor)
+    ref = r["dense"][:, _IDX]
+    errors = [np.max(np.abs(r[f"lone{grid}"] - ref)) for grid in _GRIDS]
+    assert all(b < a for a, b in zip(errors, errors[1:], strict=False)), errors
+    assert errors[-1] < errors[0] / 20, errors
+
+
+# ---------------------------------------------------------------------------------------------
+# 6. count can only be read inside a full set
+# ---------------------------------------------------------------------------------------------
+
+
+def test_count_refuses_partial_sets(mqn_params):
+    rng = np.random.default_rng(7)
+    obs = rng.standard_normal((2, OBS)).astype(np.float32)
+    act = rng.uniform(-1, 1, (2, ACT)).astype(np.float32)
+    fr = fixed_fractions(2, 8)
+    part = scale_fractions(fr, 0.1)
+    assert not part.full
+    for anchor in ANCHORS:
+        critic = _critic(anchor=anchor, gap_weight="count")
+        with pytest.raises(ValueError):
+            critic.quantiles(mqn_params, obs, act, part)
+        with pytest.raises(ValueError):
+            critic.quantiles(mqn_params, obs, act,
+                             Fractions(fr.tau[:, :1], fr.widths[:, :1], False))
+
+
+@jax.jit
+def _ensemble_readings(params, obs, act):
+    critic = _critic()
+    fixed = fixed_fractions(obs.shape[0], 5)
+    second = jax.tree.map(lambda p: p[1], params)
+    return (critic.quantiles(params, obs, act, fixed),
+            critic.evaluate_sorted(second, obs, act, fixed.tau))
+
+
+def test_ensemble_axis_and_members_differ(mqn_params):
+    rng = np.random.default_rng(9)
+    obs = rng.standard_normal((3, OBS)).astype(np.float32)
+    act = rng.uniform(-1, 1, (3, ACT)).astype(np.float32)
+    z, z_second = (np.asarray(v) for v in _ensemble_readings(mqn_params, obs, act))
+    assert z.shape == (2, 3, 5)
+    assert not np.allclose(z[0], z[1])  # twin critics start from different keys
+    np.testing.assert_allclose(z_second, z[1], rtol=1e-5, atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------
+# 9. tanh-Gaussian policy
+# ---------------------------------------------------------------------------------------------
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=SEEDS)
+def test_tanh_gaussian_log_prob_matches_numpy(seed):
+    rng = np.random.default_rng(seed)
+    mean = rng.uniform(-2, 2, (5, 3))
+    log_std = rng.uniform(-3, 1, (5, 3))
+    u = np.clip(mean + np.exp(log_std) * rng.standard_normal((5, 3)), -6, 6)
+    ref = np.sum(norm.logpdf(u, mean, np.exp(log_std)) - np.log(1.0 - np.tanh(u) ** 2), -1)
+    got = np.asarray(tanh_gaussian_log_prob(*(jnp.asarray(x, jnp.float32)
+                                              for x in (u, mean, log_std))))
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=2e-3)
+
+
+@pytest.mark.parametrize("num", [None, 7])
+def test_tanh_gaussian_sample_shapes_and_values(num):
+    key = jax.random.key(3, impl="unsafe_rbg")
+    rng = np.random.default_rng(0)
+    mean = rng.uniform(-1, 1, (4, 2)).astype(np.float32)
+    log_std = rng.uniform(-2, 0.5, (4, 2)).astype(np.float32)
+    action, logp = tanh_gaussian_sample(key, jnp.asarray(mean), jnp.asarray(log_std), num=num)
+    shape = (4, 2) if num is None else (4, num, 2)
+    assert action.shape == shape and logp.shape == shape[:-1]
+    # reference: the same normal draws, pushed through tanh with the change of variables
+    m = mean if num is None else np.broadcast_to(mean[:, None], shape)
+    s = log_std if num is None else np.broadcast_to(log_std[:, None], shape)
+    u = m + np.exp(s) * np.asarray(jax.random.normal(key, shape))
+    np.testing.assert_allclose(np.asarray(action), np.tanh(u), atol=1e-5)
+    ref = np.sum(norm.logpdf(u, m, np.exp(s)) - np.log(1.0 - np.tanh(u) ** 2), -1)
+    np.testing.assert_allclose(np.asarray(logp), ref, rtol=1e-4, atol=2e-3)
+    if num is not None:  # the M actions per input are different draws
+        assert np.unique(np.asarray(action)[0, :, 0]).size == num
+
+
+@jax.jit
+def _actor_outputs(key, obs):
+    actor = TanhGaussianActor(ACT, hidden=16)
+    params = actor.init(key, obs[:1])
+    return actor.apply(jax.tree.map(lambda p: 1e3 * p, params), obs)
+
+
+def test_actor_log_std_is_clipped():
+    obs = jnp.asarray(np.random.default_rng(0).standard_normal((64, OBS)) * 10, jnp.float32)
+    mean, log_std = _actor_outputs(jax.random.PRNGKey(0), obs)
+    assert mean.shape == log_std.shape == (64, ACT)
+    ls = np.asarray(log_std)
+    assert np.all((ls >= -20.0) & (ls <= 2.0))
+    assert ls.min() == -20.0 or ls.max() == 2.0  # the clip is active at this scale
+    assert np.all(np.isfinite(np.asarray(mean)))

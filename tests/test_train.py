@@ -1,0 +1,122 @@
+"""The fused trainer and the SPEC 7 run directory, on short Two-paths runs."""
+
+import csv
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from mqncqr.algos import get_algorithm
+from mqncqr.algos.presets import apply_presets
+from mqncqr.cli import main
+from mqncqr.evaluate import EVAL_KEYS
+from mqncqr.tasks import get_task
+from mqncqr.train import PROGRESS_COLUMNS, RunArgs, make_train_chunk, train
+
+TINY = dict(hidden=16, embed_dim=8, actor_hidden=16, n_quantiles=8, n_target_quantiles=8,
+            n_risk_quantiles=8, batch_size=32, num_penalty_actions=2)
+
+
+def read_csv(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def short_run(tmp_path, name, algo="mqn-cqr", steps=100, **overrides):
+    algo = get_algorithm(algo)
+    task = get_task("two-paths")
+    config = dataclasses.replace(task.configure(algo.default_config()), **{**TINY, **overrides})
+    run = RunArgs(algo=algo.name, steps=steps, scan_steps=25, eval_every=50, eval_episodes=20,
+                  final_episodes=50, progress=False)
+    dataset = task.make_dataset(2000, 0)
+    return train(algo, config, run, dataset, task, tmp_path / name)
+
+
+def test_run_directory_has_every_spec7_file_and_column(tmp_path):
+    _, summary = short_run(tmp_path, "run", risk="cvar:0.1")
+    out = tmp_path / "run"
+    for name in ("config.json", "progress.csv", "eval.csv", "summary.json"):
+        assert (out / name).is_file(), name
+    assert (out / "checkpoints" / "last.msgpack").stat().st_size > 0
+    rows = read_csv(out / "progress.csv")
+    assert len(rows) == 4 and [int(r["step"]) for r in rows] == [25, 50, 75, 100]
+    assert set(PROGRESS_COLUMNS) <= set(rows[0])
+    assert all(float(r["crossing_ratio"]) == 0.0 for r in rows)  # MQN never crosses
+    evals = read_csv(out / "eval.csv")
+    assert [int(r["step"]) for r in evals] == [50, 100]
+    assert {"step", *EVAL_KEYS} <= set(evals[0])
+    saved = json.loads((out / "summary.json").read_text())
+    assert saved == json.loads(json.dumps(summary))
+    assert {"algo", "dataset", "risk", "steps", "seed", "final"} <= set(saved)
+    assert set(EVAL_KEYS) <= set(saved["final"])
+    assert saved["risk"] == "cvar:0.1" and saved["steps"] == 100
+    config = json.loads((out / "config.json").read_text())
+    assert config["config"]["risk"] == "cvar:0.1" and config["run"]["steps"] == 100
+
+
+def test_iqn_critic_crosses_somewhere(tmp_path):
+    short_run(tmp_path, "iqn", algo="iqn-cqr", steps=50)
+    rows = read_csv(tmp_path / "iqn" / "progress.csv")
+    assert any(float(r["crossing_ratio"]) > 0 for r in rows)
+
+
+def test_same_seed_same_numbers(tmp_path):
+    short_run(tmp_path, "a", steps=50)
+    short_run(tmp_path, "b", steps=50)
+    drop = lambda rows: [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]  # noqa: E731
+    assert drop(read_csv(tmp_path / "a" / "progress.csv")) == drop(
+        read_csv(tmp_path / "b" / "progress.csv"))
+
+
+def test_cql_penalty_with_lagrange_stays_bounded(tmp_path):
+    """SPEC 2.4: the default Lagrange form keeps a short run finite and bounded."""
+    _, summary = short_run(tmp_path, "cql", steps=500, penalty="cql", min_z_weight=10.0,
+                           lagrange_threshold=10.0)
+    rows = read_csv(tmp_path / "cql" / "progress.csv")
+    for r in rows:
+        for key in ("critic_loss", "cql_gap", "alpha_prime", "z_low", "z_high"):
+            assert np.isfinite(float(r[key])), key
+        # returns lie in [-20, 0]; a runaway penalty drives quantiles far outside
+        assert -200 < float(r["z_low"]) <= float(r["z_high"]) < 200
+        assert float(r["alpha_prime"]) < 1e3
+
+
+def test_fused_chunk_compiles_once(tmp_path):
+    algo = get_algorithm("mqn-cqr")
+    task = get_task("two-paths")
+    config = dataclasses.replace(task.configure(algo.default_config()), **TINY)
+    dataset = task.make_dataset(500, 0)
+    state = algo.init(config, dataset.obs_dim, dataset.act_dim, jax.random.PRNGKey(0))
+    chunk = make_train_chunk(algo, config, 5)
+    data = jax.device_put(dataset.as_batch())
+    state, metrics = chunk(state, data, jax.random.PRNGKey(1))
+    state, metrics = chunk(state, data, jax.random.PRNGKey(2))
+    assert chunk._cache_size() == 1
+    assert int(state.step) == 10
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+
+
+def test_cli_train_writes_run_and_prints_summary(tmp_path, capsys):
+    out = tmp_path / "cli"
+    code = main(["train", "--steps", "20", "--scan-steps", "10", "--hidden", "16",
+                 "--embed-dim", "8", "--actor-hidden", "16", "--n-quantiles", "8",
+                 "--batch-size", "32", "--final-episodes", "20", "--no-progress",
+                 "--out", str(out)])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "worst-0.1" in printed and str(out) in printed
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["risk"] == "cvar:0.1"  # the front door is risk-averse
+    assert summary["algo"] == "mqn-cqr" and summary["dataset"] == "two-paths"
+
+
+def test_presets_apply_in_order_and_reject_unknown():
+    config = get_algorithm("mqn-cqr").default_config()
+    released = apply_presets(config, ["released"])
+    assert (released.anchor, released.gap_weight, released.nonneg) == ("bottom", "count", "relu")
+    task = apply_presets(released, ["walker2d-medium-replay-cvar0.1"])
+    assert task.actor_lr == 3e-6 and task.risk == "cvar:0.1" and task.anchor == "bottom"
+    with pytest.raises(ValueError, match="unknown preset"):
+        apply_presets(config, ["nope"])
