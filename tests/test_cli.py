@@ -60,3 +60,8 @@ def test_presets_lists_released_and_paper_tasks(capsys):
     for env in ("halfcheetah", "hopper", "walker2d"):
         for level in ("random", "medium", "medium-replay", "medium-expert", "expert"):
             assert {f"{env}-{level}-neutral", f"{env}-{level}-cvar0.1"} <= names
+
+
+def test_bench_rejects_unknown_case(capsys):
+    code, _, err = run_cli(["bench", "--cases", "nope"], capsys)
+    assert code == 2 and "unknown bench case" in err and "Traceback" not in err
