@@ -120,3 +120,27 @@ def test_presets_apply_in_order_and_reject_unknown():
     assert task.actor_lr == 3e-6 and task.risk == "cvar:0.1" and task.anchor == "bottom"
     with pytest.raises(ValueError, match="unknown preset"):
         apply_presets(config, ["nope"])
+
+
+def test_evaluate_command_reloads_the_checkpoint(tmp_path, capsys):
+    _, summary = short_run(tmp_path, "ev", steps=50, risk="cvar:0.1")
+    out = tmp_path / "ev"
+    assert main(["evaluate", str(out), "--episodes", "30"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    saved = json.loads((out / "evaluation.json").read_text())
+    assert printed == saved and saved["episodes"] == 30
+    assert set(EVAL_KEYS) <= set(saved)
+    # the reloaded policy is the trained one: the same path as the final evaluation
+    assert saved["violation_ratio"] == summary["final"]["violation_ratio"]
+
+
+def test_evaluate_errors_are_one_line(tmp_path, capsys):
+    assert main(["evaluate", str(tmp_path / "missing")]) == 2
+    err = capsys.readouterr().err
+    assert "not found" in err and "Traceback" not in err
+    broken = tmp_path / "broken"
+    (broken / "checkpoints").mkdir(parents=True)
+    (broken / "config.json").write_text("{not json")
+    (broken / "checkpoints" / "last.msgpack").write_bytes(b"\\x00")
+    assert main(["evaluate", str(broken)]) == 2
+    assert "malformed" in capsys.readouterr().err

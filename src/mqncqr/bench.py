@@ -28,6 +28,7 @@ CASES = {
     # the project's default MQN (median, width, softplus) with the same penalty
     "mqn-cqr-cql-default": dict(penalty="cql"),
     "mqn-cqr-paper": dict(anchor="bottom", gap_weight="count", nonneg="relu", penalty="paper"),
+    "mqn-cqr-paper-default": dict(penalty="paper"),
 }
 
 

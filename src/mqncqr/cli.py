@@ -20,6 +20,7 @@ USAGE = """usage: mqncqr COMMAND [options]
 
 commands:
   train      train an algorithm on a dataset (no arguments: the built-in default)
+  evaluate   evaluate a finished run's policy, writing RUN_DIR/evaluation.json
   presets    list the named hyperparameter presets
   bench      throughput of the training step (updates/s, GFLOP/s)
 Run `mqncqr COMMAND --help` for the options of a command."""
@@ -127,7 +128,24 @@ def cmd_bench(argv: list[str]) -> int:
     return 0
 
 
-COMMANDS = {"train": cmd_train, "presets": cmd_presets, "bench": cmd_bench}
+def cmd_evaluate(argv: list[str]) -> int:
+    import json
+
+    from mqncqr.train import evaluate_run
+
+    parser = argparse.ArgumentParser(prog="mqncqr evaluate",
+                                     description="Evaluate a run's policy (SPEC 5 metrics).")
+    parser.add_argument("run_dir", help="a run directory written by `mqncqr train`")
+    parser.add_argument("--episodes", type=int, default=100, help="evaluation episodes")
+    parser.add_argument("--seed", type=int, default=None, help="episode seed")
+    args = parser.parse_args(argv)
+    result = evaluate_run(args.run_dir, args.episodes, args.seed)
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+COMMANDS = {"train": cmd_train, "evaluate": cmd_evaluate, "presets": cmd_presets,
+            "bench": cmd_bench}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -214,5 +214,47 @@ def _progress_bar(run: RunArgs):
     return tqdm(total=run.steps, unit="upd", dynamic_ncols=True)
 
 
-def load_summary(run_dir: str | Path) -> dict:
-    return json.loads((Path(run_dir) / "summary.json").read_text())
+def load_run(run_dir: str | Path):
+    """(algo, config, run args, trained state) of a finished run directory.
+
+    Raises ValueError with the file and the problem when something is missing or malformed.
+    """
+    from mqncqr.algos import get_algorithm
+
+    run_dir = Path(run_dir)
+    config_path = run_dir / "config.json"
+    checkpoint = run_dir / "checkpoints" / "last.msgpack"
+    for path in (config_path, checkpoint):
+        if not path.is_file():
+            raise ValueError(f"{path} not found: is {run_dir} a finished run directory?")
+    try:
+        saved = json.loads(config_path.read_text())
+        algo = get_algorithm(saved["algo"])
+        config = algo.config_cls(**saved["config"])
+        run = RunArgs(**{**saved["run"], "preset": tuple(saved["run"].get("preset", ()))})
+        dims = saved["dataset"]["obs_dim"], saved["dataset"]["act_dim"]
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise ValueError(f"{config_path} is malformed: {err}") from None
+    template = algo.init(config, *dims, jax.random.PRNGKey(0))
+    try:
+        state = serialization.from_bytes(template, checkpoint.read_bytes())
+    except Exception as err:  # msgpack raises several types on damaged input
+        raise ValueError(f"{checkpoint} cannot be read: {err}") from None
+    return algo, config, run, state
+
+
+def evaluate_run(run_dir: str | Path, episodes: int = 100, seed: int | None = None) -> dict:
+    """Evaluate a finished run's policy and write RUN_DIR/evaluation.json (SPEC 5 keys)."""
+    from mqncqr.tasks import get_task
+
+    if episodes < 1:
+        raise ValueError(f"--episodes must be positive, got {episodes}")
+    algo, config, run, state = load_run(run_dir)
+    task = get_task(run.dataset)
+    policy_fn = jax.jit(lambda obs: algo.act(config, state, obs))
+    result = evaluate(task.make_env(),
+                      lambda obs: np.asarray(policy_fn(jnp.asarray(obs, jnp.float32))),
+                      episodes, run.seed + 2 * 10**6 if seed is None else seed,
+                      task.max_steps, task.reference)
+    write_json_atomic(Path(run_dir) / "evaluation.json", result)
+    return result
