@@ -210,7 +210,7 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
     actor = TanhGaussianActor(act_dim, config.actor_hidden)
     risk = RiskMeasure.parse(config.risk)
     actor_tx, critic_tx, alpha_tx, lagrange_tx = _optimizers(config)
-    keys = jax.random.split(key, 9)
+    keys = jax.random.split(key, 10)
     alpha = jnp.exp(state.log_alpha) if config.learn_alpha else jnp.asarray(config.alpha)
 
     # ---- TD target (eq. 18): min over the twin target critics, per fraction ----
@@ -330,7 +330,7 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
     )
     if config.diagnostics_batch > 0:
         head = jax.tree.map(lambda x: x[: config.diagnostics_batch], batch)
-        metrics.update(critic_diagnostics(critic, critic_params, head, keys[3]))
+        metrics.update(critic_diagnostics(critic, critic_params, head, keys[9]))
     return new_state, metrics
 
 
