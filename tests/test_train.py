@@ -28,7 +28,8 @@ def short_run(tmp_path, name, algo="mqn-cqr", steps=100, **overrides):
     algo = get_algorithm(algo)
     task = get_task("two-paths")
     config = dataclasses.replace(task.configure(algo.default_config()), **{**TINY, **overrides})
-    run = RunArgs(algo=algo.name, steps=steps, scan_steps=25, eval_every=50, eval_episodes=20,
+    run = RunArgs(algo=algo.name, dataset="two-paths", dataset_size=2000, steps=steps,
+                  scan_steps=25, eval_every=50, eval_episodes=20,
                   final_episodes=50, progress=False)
     dataset = task.make_dataset(2000, 0)
     return train(algo, config, run, dataset, task, tmp_path / name)
@@ -65,9 +66,8 @@ def test_iqn_critic_crosses_somewhere(tmp_path):
 def test_same_seed_same_numbers(tmp_path):
     short_run(tmp_path, "a", steps=50)
     short_run(tmp_path, "b", steps=50)
-    drop = lambda rows: [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]  # noqa: E731
-    assert drop(read_csv(tmp_path / "a" / "progress.csv")) == drop(
-        read_csv(tmp_path / "b" / "progress.csv"))
+    for name in ("progress.csv", "eval.csv"):
+        assert read_csv(tmp_path / "a" / name) == read_csv(tmp_path / "b" / name)
 
 
 def test_cql_penalty_with_lagrange_stays_bounded(tmp_path):
@@ -109,7 +109,9 @@ def test_cli_train_writes_run_and_prints_summary(tmp_path, capsys):
     assert "worst-0.1" in printed and str(out) in printed
     summary = json.loads((out / "summary.json").read_text())
     assert summary["risk"] == "cvar:0.1"  # the front door is risk-averse
-    assert summary["algo"] == "mqn-cqr" and summary["dataset"] == "two-paths"
+    assert summary["algo"] == "mqn-cqr" and summary["dataset"] == "pointmass"
+    assert (out / "trajectories.png").stat().st_size > 1000  # the picture of the policy
+    assert "trajectories.png" in printed
 
 
 def test_presets_apply_in_order_and_reject_unknown():

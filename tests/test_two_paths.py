@@ -73,7 +73,7 @@ def test_multistep_dataset_links_episodes_and_pays_at_the_end():
 def _train_two_paths(risk, tmp_path_factory):
     algo, task = get_algorithm("mqn-cqr"), get_task("two-paths")
     config = dataclasses.replace(task.configure(algo.default_config()), risk=risk)
-    run = RunArgs(**dict(task.run_overrides, progress=False, eval_every=0))
+    run = RunArgs(**dict(task.run_overrides, dataset=task.name, progress=False, eval_every=0))
     out = tmp_path_factory.mktemp(risk.replace(":", "")) / "run"
     state, summary = train(algo, config, run, task.make_dataset(10_000, 0), task, out)
     return algo, config, state, summary

@@ -15,12 +15,14 @@ from typing import Annotated
 import tyro
 
 from mqncqr.data.dataset import DatasetError
+from mqncqr.train import TrainingInterrupted
 
 USAGE = """usage: mqncqr COMMAND [options]
 
 commands:
   train      train an algorithm on a dataset (no arguments: the built-in default)
   evaluate   evaluate a finished run's policy, writing RUN_DIR/evaluation.json
+  plot       figures of one or several runs (learning curves, returns, quantiles)
   presets    list the named hyperparameter presets
   bench      throughput of the training step (updates/s, GFLOP/s)
 Run `mqncqr COMMAND --help` for the options of a command."""
@@ -41,6 +43,8 @@ def cmd_train(argv: list[str]) -> int:
     from mqncqr.tasks import get_task
     from mqncqr.train import RunArgs, train
 
+    if "--resume" in argv:
+        return _resume(argv)
     # First pass: algorithm, dataset and presets decide the defaults the full parser shows.
     # Order: algorithm defaults -> the task's defaults -> presets -> explicit flags.
     pre = argparse.ArgumentParser(add_help=False)
@@ -73,6 +77,19 @@ def cmd_train(argv: list[str]) -> int:
     out = Path(run.out) if run.out else Path("runs") / (
         f"{run.dataset}-{algo.name}-{risk}-seed{run.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
     _, summary = train(algo, config, run, dataset, task, out)
+    _print_summary(algo, config, run, summary, out)
+    return 0
+
+
+def _figures(out: Path) -> list[Path]:
+    """The end-of-run picture where the task has one (PointMass trajectories)."""
+    from mqncqr.plots import trajectories
+
+    path = trajectories(out)
+    return [] if path is None else [path]
+
+
+def _print_summary(algo, config, run, summary, out) -> None:
     final = summary["final"]
     print(f"{algo.name} on {run.dataset} ({config.risk if hasattr(config, 'risk') else ''}), "
           f"{run.steps} updates in {summary['train_time_s']:.1f} s "
@@ -80,7 +97,51 @@ def cmd_train(argv: list[str]) -> int:
     print(f"  {final['episodes']} episodes: mean {final['mean_return']:.3f}, "
           f"worst-0.1 {final['worst_0.1_return']:.3f}, "
           f"violation ratio {final['violation_ratio']:.3f}")
+    best = summary.get("best") or {}
+    if best.get("step") is not None:
+        print(f"  best evaluation during training: worst-0.1 {best['worst_0.1_return']:.3f} at "
+              f"step {best['step']} (checkpoints/best.msgpack)")
+    for picture in _figures(out):
+        print(f"  figure: {picture}")
     print(f"  run directory: {out}")
+
+
+def _resume(argv: list[str]) -> int:
+    """`train --resume --out DIR [--steps N] [--no-progress]`: continue with the saved config."""
+    import json
+
+    from mqncqr.algos import get_algorithm
+    from mqncqr.tasks import get_task
+    from mqncqr.train import RunArgs, train
+
+    parser = argparse.ArgumentParser(prog="mqncqr train --resume", add_help=False)
+    parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--out")
+    parser.add_argument("--steps", type=int)
+    parser.add_argument("--no-progress", action="store_true")
+    known, unknown = parser.parse_known_args(argv)
+    if unknown:
+        raise CliError(f"--resume continues the run in --out with its saved configuration; "
+                       f"only --steps and --no-progress may be given with it, not {unknown}")
+    if not known.out:
+        raise CliError("--resume needs --out RUN_DIR, the run to continue")
+    out = Path(known.out)
+    config_path = out / "config.json"
+    if not config_path.is_file():
+        raise CliError(f"{config_path} not found: nothing to resume in {out}")
+    try:
+        saved = json.loads(config_path.read_text())
+        algo = get_algorithm(saved["algo"])
+        config = algo.config_cls(**saved["config"])
+        run = RunArgs(**{**saved["run"], "preset": tuple(saved["run"].get("preset", ()))})
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise CliError(f"{config_path} is malformed: {err}") from None
+    run = dataclasses.replace(run, steps=known.steps or run.steps,
+                              progress=run.progress and not known.no_progress)
+    task = get_task(run.dataset)
+    dataset = task.make_dataset(run.dataset_size or task.default_size, run.dataset_seed)
+    _, summary = train(algo, config, run, dataset, task, out, resume=True)
+    _print_summary(algo, config, run, summary, out)
     return 0
 
 
@@ -138,14 +199,30 @@ def cmd_evaluate(argv: list[str]) -> int:
     parser.add_argument("run_dir", help="a run directory written by `mqncqr train`")
     parser.add_argument("--episodes", type=int, default=100, help="evaluation episodes")
     parser.add_argument("--seed", type=int, default=None, help="episode seed")
+    parser.add_argument("--checkpoint", default="last", choices=("last", "best"),
+                        help="which checkpoint: the last state or the best evaluated one")
     args = parser.parse_args(argv)
-    result = evaluate_run(args.run_dir, args.episodes, args.seed)
+    result = evaluate_run(args.run_dir, args.episodes, args.seed, args.checkpoint)
     print(json.dumps(result, indent=2))
     return 0
 
 
+def cmd_plot(argv: list[str]) -> int:
+    from mqncqr.plots import plot_runs
+
+    parser = argparse.ArgumentParser(
+        prog="mqncqr plot", description="Figures of one or several runs (PNG): learning "
+        "curves, final return histogram, learned quantiles, Z tails, crossing ratio.")
+    parser.add_argument("run_dirs", nargs="+", help="run directories written by mqncqr train")
+    parser.add_argument("--out", help="folder for the PNG files (default RUN_DIR/plots)")
+    args = parser.parse_args(argv)
+    for path in plot_runs(args.run_dirs, args.out):
+        print(path)
+    return 0
+
+
 COMMANDS = {"train": cmd_train, "evaluate": cmd_evaluate, "presets": cmd_presets,
-            "bench": cmd_bench}
+            "bench": cmd_bench, "plot": cmd_plot}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -160,6 +237,9 @@ def main(argv: list[str] | None = None) -> int:
         return COMMANDS[command](rest)
     except (CliError, DatasetError, ValueError, FileNotFoundError, PermissionError) as err:
         return _fail(str(err))
+    except TrainingInterrupted as err:
+        print(f"mqncqr: {err}", file=sys.stderr)
+        return 130
     except KeyboardInterrupt:
         print("mqncqr: interrupted", file=sys.stderr)
         return 130

@@ -52,11 +52,12 @@ def run_episodes(env, policy, episodes: int, seed: int, max_steps: int):
 
 
 def evaluate(env, policy, episodes: int = 100, seed: int = 0, max_steps: int = 1000,
-             reference: tuple | None = None) -> dict:
-    """SPEC 5 keys; normalized scores only where `reference` = (random, expert) is known."""
+             reference: tuple | None = None, with_returns: bool = False) -> dict:
+    """SPEC 5 keys; normalized scores only where `reference` = (random, expert) is known.
+    With `with_returns`, also the per-episode returns under `returns`."""
     returns, risky, lengths, means = run_episodes(env, policy, episodes, seed, max_steps)
     mean, worst = float(returns.mean()), worst_fraction_mean(returns, 0.1)
-    return {
+    result = {
         "mean_return": mean,
         "std_return": float(returns.std()),
         "worst_0.1_return": worst,
@@ -67,3 +68,6 @@ def evaluate(env, policy, episodes: int = 100, seed: int = 0, max_steps: int = 1
         "mean_abs_angle": float(means["abs_angle"].mean()) if "abs_angle" in means else None,
         "episodes": int(episodes),
     }
+    if with_returns:
+        result["returns"] = returns.tolist()
+    return result

@@ -165,10 +165,11 @@ class Critic:
         Under `width` a partial set is read through a small grid between the anchor and it.
         """
         tau = fractions.tau
-        lead = jnp.broadcast_shapes(obs.shape[:-1], act.shape[:-1], tau.shape[:-1])
+        # obs and act are broadcast together; tau is left as it is, so fractions shared by
+        # many inputs (a penalty's single tau_c, the fixed diagnostic set) are embedded once.
+        lead = jnp.broadcast_shapes(obs.shape[:-1], act.shape[:-1])
         obs = jnp.broadcast_to(obs, lead + obs.shape[-1:])
         act = jnp.broadcast_to(act, lead + act.shape[-1:])
-        tau = jnp.broadcast_to(tau, lead + tau.shape[-1:])
         gather = None
         if self.kind == "mqn" and not fractions.full:
             if self.gap_weight == "count":
@@ -180,7 +181,8 @@ class Critic:
                                       self.grid_size)
         z = jax.vmap(self.evaluate_sorted, in_axes=(0, None, None, None))(params, obs, act, tau)
         if gather is not None:
-            z = jnp.take_along_axis(z, jnp.broadcast_to(gather, z.shape[:1] + gather.shape), -1)
+            z = jnp.take_along_axis(z, jnp.broadcast_to(gather, z.shape[:-1] + gather.shape[-1:]),
+                                    -1)
         return z
 
 

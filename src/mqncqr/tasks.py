@@ -7,7 +7,7 @@ import re
 from collections.abc import Callable
 
 from mqncqr.data.dataset import TransitionDataset, from_transitions
-from mqncqr.envs import two_paths
+from mqncqr.envs import pointmass, two_paths
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,11 +53,36 @@ def _two_paths(length: int) -> Task:
                 config_overrides=config, run_overrides=run)
 
 
-BUILTIN = ("two-paths", "two-paths-L")
+def _pointmass() -> Task:
+    def make_dataset(size: int, seed: int) -> TransitionDataset:
+        env = pointmass.PointMass()
+        data = pointmass.make_dataset(size, seed, env)
+        meta = dict(task="pointmass", seed=seed, size=size, generator="pointmass",
+                    env=dataclasses.asdict(env), hits=int(data["hits"].sum()),
+                    route_rows={r: int((data["routes"] == i).sum())
+                                for i, r in enumerate(pointmass.ROUTES)})
+        return from_transitions(data, source="built-in:pointmass", metadata=meta)
+
+    config = POINTMASS_CONFIG
+    run = (("steps", 5000), ("eval_every", 1000), ("eval_episodes", 50),
+           ("final_episodes", 100))
+    return Task("pointmass", make_dataset, pointmass.PointMass, 100, 20_000,
+                config_overrides=config, run_overrides=run)
+
+
+# Light enough for the 5-minute default on a 2-core CPU (see docs/results/pointmass_*.md).
+POINTMASS_CONFIG = (("hidden", 64), ("actor_hidden", 64), ("n_quantiles", 16),
+                    ("n_target_quantiles", 16), ("n_risk_quantiles", 16), ("batch_size", 256),
+                    ("num_penalty_actions", 4), ("grid_size", 4), ("min_z_weight", 1.0),
+                    ("actor_lr", 3e-4))
+
+BUILTIN = ("pointmass", "two-paths", "two-paths-L")
 
 
 def get_task(name: str) -> Task:
-    """Built-in task by name: `two-paths`, `two-paths-L` (L >= 1 extra deterministic steps)."""
+    """Built-in task by name: `pointmass`, `two-paths`, `two-paths-L` (L >= 1 extra steps)."""
+    if name == "pointmass":
+        return _pointmass()
     if name == "two-paths":
         return _two_paths(0)
     match = re.fullmatch(r"two-paths-(\d+)", name)

@@ -9,7 +9,12 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import json
+import os
+import signal
+import sys
+import threading
 import time
 from pathlib import Path
 
@@ -33,8 +38,8 @@ class RunArgs:
 
     algo: str = "mqn-cqr"
     """Algorithm: mqn-cqr or iqn-cqr (alias codac)."""
-    dataset: str = "two-paths"
-    """Built-in dataset name (two-paths, two-paths-L)."""
+    dataset: str = "pointmass"
+    """Built-in dataset name (pointmass, two-paths, two-paths-L)."""
     steps: int = 20_000
     """Number of gradient updates."""
     seed: int = 0
@@ -55,11 +60,13 @@ class RunArgs:
     """Episodes per evaluation during training."""
     final_episodes: int = 100
     """Episodes of the final evaluation written to summary.json."""
+    checkpoint_every: int = 5_000
+    """Updates between checkpoints of the latest state (also saved at every evaluation)."""
     progress: bool = True
     """Show a progress bar."""
 
     def validate(self) -> None:
-        for name in ("steps", "scan_steps", "final_episodes"):
+        for name in ("steps", "scan_steps", "final_episodes", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be positive, "
                                  f"got {getattr(self, name)}")
@@ -91,22 +98,37 @@ def prepare_run_dir(out: str | Path) -> Path:
     """Create the run directory; refuse a non-empty one so nothing is overwritten."""
     path = Path(out)
     if path.exists() and (not path.is_dir() or any(path.iterdir())):
-        raise ValueError(f"output directory {path} exists and is not empty; choose another --out")
+        raise ValueError(f"output directory {path} exists and is not empty; choose another "
+                         "--out, or add --resume to continue the run in it")
     try:
         (path / "checkpoints").mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise ValueError(f"cannot create output directory {path}: {err.strerror}") from None
+    if not os.access(path, os.W_OK):
+        raise ValueError(f"output directory {path} is not writable")
     return path
 
 
 class _CsvLog:
-    """Append-only CSV with a fixed header; flushed after every row so a crash loses little."""
+    """CSV with a fixed header, flushed after every row so a crash loses little.
 
-    def __init__(self, path: Path, columns):
+    On resume the file is cut back to the rows of steps <= `keep_until` (rows written after
+    the checkpoint was taken are recomputed identically) and appended to.
+    """
+
+    def __init__(self, path: Path, columns, keep_until: int | None = None):
         self.columns = list(columns)
+        kept = []
+        if keep_until is not None and path.exists():
+            with open(path, newline="") as f:
+                reader = csv.DictReader(f)
+                self.columns = list(reader.fieldnames or self.columns)
+                kept = [r for r in reader if r.get("step") and int(r["step"]) <= keep_until]
         self.file = open(path, "w", newline="")  # noqa: SIM115
         self.writer = csv.DictWriter(self.file, self.columns, extrasaction="ignore")
         self.writer.writeheader()
+        self.writer.writerows(kept)
+        self.file.flush()
 
     def write(self, row: dict) -> None:
         self.writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in self.columns})
@@ -116,22 +138,99 @@ class _CsvLog:
         self.file.close()
 
 
-def train(algo: Algorithm, config, run: RunArgs, dataset: TransitionDataset, task, out: Path):
-    """Train `algo` on `dataset`, evaluate on `task`'s env, write the run directory."""
+class TrainingInterrupted(Exception):
+    """Ctrl-C during training: a checkpoint was saved; the message says how to resume."""
+
+
+class _StopOnSigint:
+    """The first Ctrl-C asks the loop to stop after the current compiled call; the second
+    one interrupts at once (without a checkpoint)."""
+
+    def __init__(self):
+        self.requested = False
+        self._previous = None
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\nmqncqr: stopping after the current chunk of updates to save a checkpoint "
+              "(Ctrl-C again to abort without one)", file=sys.stderr, flush=True)
+
+    def __exit__(self, *exc):
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+        return False
+
+
+def dataset_fingerprint(dataset: TransitionDataset) -> str:
+    """sha256 of the arrays: a resumed run must see exactly the data it started with."""
+    digest = hashlib.sha256()
+    for key in ("observations", "actions", "rewards", "next_observations", "dones"):
+        digest.update(np.ascontiguousarray(getattr(dataset, key)).tobytes())
+    return digest.hexdigest()
+
+
+def save_checkpoint(path: Path, state, loop: dict) -> None:
+    """Atomically write {state, loop} as msgpack (no pickle)."""
+    payload = {"state": serialization.to_state_dict(state), "loop": loop}
+    write_bytes_atomic(path, serialization.msgpack_serialize(payload))
+
+
+def load_checkpoint(path: Path, template):
+    """(state, loop dict) from a checkpoint; ValueError naming the file if it is unreadable."""
+    if not path.is_file():
+        raise ValueError(f"{path} not found")
+    try:
+        raw = serialization.msgpack_restore(path.read_bytes())
+        state = serialization.from_state_dict(template, raw["state"])
+        loop = dict(raw["loop"])
+    except Exception as err:  # msgpack and flax raise several types on damaged input
+        raise ValueError(f"{path} cannot be read: {err}") from None
+    return state, loop
+
+
+def train(algo: Algorithm, config, run: RunArgs, dataset: TransitionDataset, task, out: Path,
+          resume: bool = False):
+    """Train `algo` on `dataset`, evaluate on `task`'s env, write the run directory.
+
+    With `resume`, continue the run in `out` from checkpoints/last.msgpack: parameters, step,
+    random stream and logs continue exactly as if the run had never stopped.
+    Ctrl-C saves a checkpoint and raises TrainingInterrupted.
+    """
     run.validate()
     config.validate()
-    out = prepare_run_dir(out)
+    if run.dataset != task.name:
+        raise ValueError(f"RunArgs.dataset is {run.dataset!r} but the task is {task.name!r}")
+    out = Path(out)
+    fingerprint = dataset_fingerprint(dataset)
     risk = getattr(config, "risk", "neutral")
+    init_key, train_key = jax.random.split(jax.random.PRNGKey(run.seed))
+    state = algo.init(config, dataset.obs_dim, dataset.act_dim, init_key)
+    loop = {"step": 0, "chunk": 0, "best_step": None, "best_score": None}
+    if resume:
+        saved = json.loads((out / "config.json").read_text())
+        if saved["dataset"].get("fingerprint") != fingerprint:
+            raise ValueError(f"{out}: the dataset differs from the one the run started with")
+        state, loop = load_checkpoint(out / "checkpoints" / "last.msgpack", state)
+        if loop["step"] > run.steps:
+            raise ValueError(f"{out} is already at step {loop['step']} > --steps {run.steps}")
+    else:
+        out = prepare_run_dir(out)
     write_json_atomic(out / "config.json", {
         "algo": algo.name, "run": dataclasses.asdict(run),
         "config": dataclasses.asdict(config), "dataset": {
             "source": dataset.source, "size": len(dataset), "obs_dim": dataset.obs_dim,
-            "act_dim": dataset.act_dim, "metadata": dataset.metadata},
+            "act_dim": dataset.act_dim, "fingerprint": fingerprint,
+            "metadata": dataset.metadata},
         "jax": {"version": jax.__version__, "backend": jax.default_backend()},
     })
-    init_key, train_key, eval_seed = (*jax.random.split(jax.random.PRNGKey(run.seed)),
-                                      run.seed)
-    state = algo.init(config, dataset.obs_dim, dataset.act_dim, init_key)
+    eval_seed = run.seed
     data = jax.device_put(dataset.as_batch())
     policy_fn = jax.jit(lambda state, obs: algo.act(config, state, obs))
     env = task.make_env()
@@ -139,94 +238,126 @@ def train(algo: Algorithm, config, run: RunArgs, dataset: TransitionDataset, tas
     def policy_of(state):
         return lambda obs: np.asarray(policy_fn(state, jnp.asarray(obs, jnp.float32)))
 
+    def checkpoint(name="last.msgpack"):
+        save_checkpoint(out / "checkpoints" / name, state, loop)
+
     chunks = {}
+    done = first = loop["step"]
+    keep = done if resume else None
     progress_log = eval_log = writer = bar = None
-    done, last_eval = 0, None
+    last_eval = None
     start = time.perf_counter()
+    since_checkpoint = 0
     try:
-        eval_log = _CsvLog(out / "eval.csv", ("step",) + EVAL_KEYS)
-        writer = _tensorboard(out)
-        bar = _progress_bar(run)
-        chunk_index = 0
-        while done < run.steps:
-            n = min(run.scan_steps, run.steps - done)
-            if n not in chunks:
-                chunks[n] = make_train_chunk(algo, config, n)
-            state, metrics = chunks[n](state, data, jax.random.fold_in(train_key, chunk_index))
-            metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            chunk_index += 1
-            done += n
-            if progress_log is None:
-                extra = [k for k in sorted(metrics) if k not in PROGRESS_COLUMNS]
-                progress_log = _CsvLog(out / "progress.csv", PROGRESS_COLUMNS + tuple(extra)
-                                       + ("wall_time",))
-            row = dict(metrics, step=done, wall_time=time.perf_counter() - start)
-            progress_log.write(row)
-            if writer is not None:
-                for k, v in metrics.items():
-                    writer.add_scalar(f"train/{k}", v, done)
-            if not all(np.isfinite(v) for v in metrics.values()):
-                bad = [k for k, v in metrics.items() if not np.isfinite(v)]
-                raise FloatingPointError(f"non-finite metrics at step {done}: {bad}")
-            if run.eval_every and (done % run.eval_every < n or done == run.steps):
-                last_eval = evaluate(env, policy_of(state), run.eval_episodes,
-                                     eval_seed + done, task.max_steps, task.reference)
-                eval_log.write(dict(last_eval, step=done))
+        with _StopOnSigint() as stop:
+            eval_log = _CsvLog(out / "eval.csv", ("step",) + EVAL_KEYS, keep)
+            if resume and (out / "progress.csv").exists():
+                progress_log = _CsvLog(out / "progress.csv", PROGRESS_COLUMNS, keep)
+            writer = _tensorboard(out, done if resume else None)
+            bar = _progress_bar(run, done)
+            while done < run.steps:
+                if stop.requested:
+                    checkpoint()
+                    raise TrainingInterrupted(
+                        f"interrupted at step {done} of {run.steps}; checkpoint saved. Resume "
+                        f"with: mqncqr train --resume --out {out}")
+                n = min(run.scan_steps, run.steps - done)
+                if n not in chunks:
+                    chunks[n] = make_train_chunk(algo, config, n)
+                state, metrics = chunks[n](state, data, jax.random.fold_in(train_key,
+                                                                           loop["chunk"]))
+                metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                done += n
+                since_checkpoint += n
+                loop.update(step=done, chunk=loop["chunk"] + 1)
+                if progress_log is None:
+                    extra = [k for k in sorted(metrics) if k not in PROGRESS_COLUMNS]
+                    progress_log = _CsvLog(out / "progress.csv", PROGRESS_COLUMNS + tuple(extra))
+                progress_log.write(dict(metrics, step=done))
                 if writer is not None:
-                    for k in ("mean_return", "worst_0.1_return", "violation_ratio"):
-                        writer.add_scalar(f"eval/{k}", last_eval[k], done)
-            if bar is not None:
-                bar.update(n)
-                post = {"upd/s": f"{done / (time.perf_counter() - start):.0f}",
-                        "critic": f"{metrics['critic_loss']:.3g}"}
-                if last_eval is not None:
-                    post["mean"] = f"{last_eval['mean_return']:.2f}"
-                    post["worst0.1"] = f"{last_eval['worst_0.1_return']:.2f}"
-                bar.set_postfix(post)
+                    for k, v in metrics.items():
+                        writer.add_scalar(f"train/{k}", v, done)
+                if not all(np.isfinite(v) for v in metrics.values()):
+                    bad = [k for k, v in metrics.items() if not np.isfinite(v)]
+                    raise FloatingPointError(f"non-finite metrics at step {done}: {bad}; the "
+                                             "last good checkpoint is kept")
+                evaluated = False
+                if run.eval_every and (done % run.eval_every < n or done == run.steps):
+                    last_eval = evaluate(env, policy_of(state), run.eval_episodes,
+                                         eval_seed + done, task.max_steps, task.reference)
+                    eval_log.write(dict(last_eval, step=done))
+                    evaluated = True
+                    if writer is not None:
+                        for k in ("mean_return", "worst_0.1_return", "violation_ratio"):
+                            writer.add_scalar(f"eval/{k}", last_eval[k], done)
+                    score = last_eval["worst_0.1_return"]
+                    if loop["best_score"] is None or score > loop["best_score"]:
+                        loop.update(best_step=done, best_score=score)
+                        checkpoint("best.msgpack")
+                if evaluated or since_checkpoint >= run.checkpoint_every or done == run.steps:
+                    checkpoint()
+                    since_checkpoint = 0
+                if bar is not None:
+                    bar.update(n)
+                    speed = (done - first) / (time.perf_counter() - start)
+                    post = {"upd/s": f"{speed:.0f}",
+                            "critic": f"{metrics['critic_loss']:.3g}"}
+                    if last_eval is not None:
+                        post["mean"] = f"{last_eval['mean_return']:.2f}"
+                        post["worst0.1"] = f"{last_eval['worst_0.1_return']:.2f}"
+                    bar.set_postfix(post)
     finally:
         for handle in (progress_log, eval_log, writer, bar):
             if handle is not None:
                 handle.close()
     train_time = time.perf_counter() - start
-    write_bytes_atomic(out / "checkpoints" / "last.msgpack", serialization.to_bytes(state))
-    final = evaluate(env, policy_of(state), run.final_episodes, eval_seed + 10**6,
-                     task.max_steps, task.reference)
+    returns = evaluate(env, policy_of(state), run.final_episodes, eval_seed + 10**6,
+                       task.max_steps, task.reference, with_returns=True)
+    final = {k: v for k, v in returns.items() if k != "returns"}
     summary = {"algo": algo.name, "dataset": run.dataset, "risk": risk, "steps": run.steps,
-               "seed": run.seed, "final": final, "train_time_s": train_time,
-               "updates_per_s": run.steps / train_time}
+               "seed": run.seed, "final": final,
+               "best": {"step": loop["best_step"], "worst_0.1_return": loop["best_score"]},
+               "train_time_s": train_time,
+               "updates_per_s": (run.steps - first) / train_time,
+               "final_returns": [float(r) for r in returns["returns"]]}
     write_json_atomic(out / "summary.json", summary)
     return state, summary
 
 
-def _tensorboard(out: Path):
+def _tensorboard(out: Path, purge_step: int | None = None):
     try:
         from tensorboardX import SummaryWriter
     except ImportError:  # optional: CSV is the record of truth
         return None
-    return SummaryWriter(str(out / "tb"))
+    return SummaryWriter(str(out / "tb"), purge_step=purge_step)
 
 
-def _progress_bar(run: RunArgs):
+def _progress_bar(run: RunArgs, initial: int = 0):
     if not run.progress:
         return None
     from tqdm.auto import tqdm
 
-    return tqdm(total=run.steps, unit="upd", dynamic_ncols=True)
+    return tqdm(total=run.steps, initial=initial, unit="upd", dynamic_ncols=True)
 
 
-def load_run(run_dir: str | Path):
-    """(algo, config, run args, trained state) of a finished run directory.
+CHECKPOINTS = ("last", "best")
+
+
+def load_run(run_dir: str | Path, checkpoint: str = "last"):
+    """(algo, config, run args, state, loop) of a run directory's `last` or `best` checkpoint.
 
     Raises ValueError with the file and the problem when something is missing or malformed.
     """
     from mqncqr.algos import get_algorithm
 
+    if checkpoint not in CHECKPOINTS:
+        raise ValueError(f"--checkpoint must be one of {CHECKPOINTS}, got {checkpoint!r}")
     run_dir = Path(run_dir)
     config_path = run_dir / "config.json"
-    checkpoint = run_dir / "checkpoints" / "last.msgpack"
-    for path in (config_path, checkpoint):
-        if not path.is_file():
-            raise ValueError(f"{path} not found: is {run_dir} a finished run directory?")
+    path = run_dir / "checkpoints" / f"{checkpoint}.msgpack"
+    for p in (config_path, path):
+        if not p.is_file():
+            raise ValueError(f"{p} not found: is {run_dir} a run directory?")
     try:
         saved = json.loads(config_path.read_text())
         algo = get_algorithm(saved["algo"])
@@ -236,25 +367,24 @@ def load_run(run_dir: str | Path):
     except (json.JSONDecodeError, KeyError, TypeError) as err:
         raise ValueError(f"{config_path} is malformed: {err}") from None
     template = algo.init(config, *dims, jax.random.PRNGKey(0))
-    try:
-        state = serialization.from_bytes(template, checkpoint.read_bytes())
-    except Exception as err:  # msgpack raises several types on damaged input
-        raise ValueError(f"{checkpoint} cannot be read: {err}") from None
-    return algo, config, run, state
+    state, loop = load_checkpoint(path, template)
+    return algo, config, run, state, loop
 
 
-def evaluate_run(run_dir: str | Path, episodes: int = 100, seed: int | None = None) -> dict:
-    """Evaluate a finished run's policy and write RUN_DIR/evaluation.json (SPEC 5 keys)."""
+def evaluate_run(run_dir: str | Path, episodes: int = 100, seed: int | None = None,
+                 checkpoint: str = "last") -> dict:
+    """Evaluate a run's policy and write RUN_DIR/evaluation.json (SPEC 5 keys)."""
     from mqncqr.tasks import get_task
 
     if episodes < 1:
         raise ValueError(f"--episodes must be positive, got {episodes}")
-    algo, config, run, state = load_run(run_dir)
+    algo, config, run, state, loop = load_run(run_dir, checkpoint)
     task = get_task(run.dataset)
     policy_fn = jax.jit(lambda obs: algo.act(config, state, obs))
     result = evaluate(task.make_env(),
                       lambda obs: np.asarray(policy_fn(jnp.asarray(obs, jnp.float32))),
                       episodes, run.seed + 2 * 10**6 if seed is None else seed,
                       task.max_steps, task.reference)
+    result = dict(result, checkpoint=checkpoint, step=loop["step"])
     write_json_atomic(Path(run_dir) / "evaluation.json", result)
     return result

@@ -196,10 +196,9 @@ def penalty_fraction(config: MQNCQRConfig, key, pred: Fractions, lead: tuple) ->
     """
     if config.critic == "mqn" and config.gap_weight == "count":
         index = jax.random.randint(key, (), 0, pred.tau.shape[-1])
-        tau = jnp.broadcast_to(pred.tau[:, None, :], lead + pred.tau.shape[-1:])
-        return Fractions(tau, jnp.broadcast_to(pred.widths[:, None, :], tau.shape), True), index
+        return Fractions(pred.tau[:, None, :], pred.widths[:, None, :], True), index  # [B,1,N]
     tau_c = jax.random.uniform(key, (), minval=1e-3, maxval=1 - 1e-3)
-    tau = jnp.full(lead + (1,), tau_c)
+    tau = jnp.full((1,) * len(lead) + (1,), tau_c)  # shared by every input: embedded once
     return Fractions(tau, jnp.ones_like(tau), full=False), 0
 
 
