@@ -35,7 +35,7 @@ def discounted_rollouts(env, policy, episodes, seed, max_steps, gamma):
     obs = env.reset(episodes, rng)
     start = obs.copy()
     alive = np.ones(episodes, bool)
-    ret, disc, risky, length = np.zeros(episodes), np.ones(episodes), np.zeros(episodes), 0
+    ret, disc, risky = np.zeros(episodes), np.ones(episodes), np.zeros(episodes)
     undiscounted = np.zeros(episodes)
     for _ in range(max_steps):
         obs, reward, done, info = env.step(policy(obs))
@@ -49,7 +49,7 @@ def discounted_rollouts(env, policy, episodes, seed, max_steps, gamma):
     return start, ret, undiscounted, risky
 
 
-def probe(variant: dict, risk: str, seed: int, steps: int | None) -> dict:
+def probe(variant: dict, risk: str, seed: int, steps: int | None, keep: str | None = None) -> dict:
     variant = dict(variant)
     name = variant.pop("name", "variant")
     task = get_task("pointmass")
@@ -60,11 +60,13 @@ def probe(variant: dict, risk: str, seed: int, steps: int | None) -> dict:
     run = RunArgs(**{**dict(task.run_overrides), "dataset": "pointmass", "seed": seed,
                      "progress": False, **({"steps": steps} if steps else {}), **run_kw})
     dataset = task.make_dataset(run.dataset_size or task.default_size, run.dataset_seed)
-    with tempfile.TemporaryDirectory() as out:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = f"{keep}/{name}-{risk.replace(':', '')}-seed{seed}" if keep else f"{tmp}/run"
         start = time.perf_counter()
-        state, summary = train(algo, config, run, dataset, task, f"{out}/run")
+        state, summary = train(algo, config, run, dataset, task, out)
         wall = time.perf_counter() - start
-        evals = [dict(r) for r in _read_csv(f"{out}/run/eval.csv")]
+        evals = [dict(r) for r in _read_csv(f"{out}/eval.csv")]
+        progress = _read_csv(f"{out}/progress.csv")
     policy_fn = jax.jit(lambda obs: algo.act(config, state, obs))
     policy = lambda obs: np.asarray(policy_fn(jnp.asarray(obs, jnp.float32)))  # noqa: E731
     env = task.make_env()
@@ -76,6 +78,16 @@ def probe(variant: dict, risk: str, seed: int, steps: int | None) -> dict:
     z = algo.quantiles(config, state, obs0, policy_fn(obs0), fr)  # [E, B, 32]
     z = np.asarray(jnp.min(z, axis=0))
     cvar_w = np.asarray(full_set_weights(RiskMeasure.parse("cvar:0.1"), fr, False))
+    # the decision at the disk's edge: straight in, or down / left round it
+    edge = jnp.asarray([[0.8, 0.8, 0.1, 0.1]] * 3, jnp.float32)
+    moves = jnp.asarray([[-1.0, -1.0], [0.0, -1.0], [-1.0, 0.0]], jnp.float32)
+    fr3 = fixed_fractions(3, 32)
+    z_edge = np.asarray(jnp.min(algo.quantiles(config, state, edge, moves, fr3), axis=0))
+    cvar3 = np.asarray(full_set_weights(RiskMeasure.parse("cvar:0.1"), fr3, False))
+    edge_reading = {name: {"mean": float(z_edge[i].mean()),
+                           "cvar0.1": float((z_edge[i] * cvar3[i]).sum())}
+                    for i, name in enumerate(("straight", "down", "left"))}
+    edge_reading["policy_action"] = np.asarray(policy_fn(edge[:1]))[0].tolist()
     final = summary["final"]
     return {
         "name": name, "risk": risk, "seed": seed, "steps": run.steps, "wall_s": wall,
@@ -88,6 +100,8 @@ def probe(variant: dict, risk: str, seed: int, steps: int | None) -> dict:
                "undiscounted_worst0.1": worst_fraction_mean(undisc, 0.1),
                "risky_steps": float(risky.mean())},
         "critic": {"mean": float(z.mean()), "cvar0.1": float((z * cvar_w).sum(-1).mean())},
+        "edge": edge_reading,
+        "last_progress": {k: float(v) for k, v in progress[-1].items() if v != ""},
     }
 
 
@@ -105,11 +119,12 @@ def main():
     parser.add_argument("--risks", nargs="*", default=["cvar:0.1", "neutral"])
     parser.add_argument("--seeds", nargs="*", type=int, default=[0])
     parser.add_argument("--steps", type=int, default=None)
+    parser.add_argument("--keep", default=None, help="keep the run directories under here")
     args = parser.parse_args()
     for text in args.variant or ['{"name": "default"}']:
         for seed in args.seeds:
             for risk in args.risks:
-                row = probe(json.loads(text), risk, seed, args.steps)
+                row = probe(json.loads(text), risk, seed, args.steps, args.keep)
                 print(json.dumps(row), flush=True)
                 with open(args.out, "a") as f:
                     f.write(json.dumps(row) + "\n")

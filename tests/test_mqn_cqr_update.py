@@ -196,3 +196,18 @@ def test_config_validation(field, value):
     with pytest.raises(ValueError):
         dataclasses.replace(_config(), **{field: value}).validate()
     _config().validate()
+
+
+@pytest.mark.parametrize("backup_entropy", [False, True])
+def test_backup_entropy_controls_the_soft_bonus_in_the_target(backup_entropy):
+    """Off, the TD target does not depend on the temperature; on, it does (eq. 18)."""
+    config = _config(penalty="none", diagnostics_batch=0, backup_entropy=backup_entropy)
+    update = jax.jit(functools.partial(mqn_cqr.update, config))
+    state = _initial_state("mqn")
+    batch, key = _batch(3), jax.random.PRNGKey(4)
+    targets = [float(update(state.replace(log_alpha=jnp.float32(np.log(a))), batch, key)[1]
+                     ["target_mean"]) for a in (1e-3, 10.0)]
+    if backup_entropy:
+        assert abs(targets[0] - targets[1]) > 1e-3
+    else:
+        assert targets[0] == targets[1]

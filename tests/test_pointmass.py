@@ -103,11 +103,14 @@ def test_dataset_rows_form_consecutive_episodes():
     cont = ~end[:-1]
     np.testing.assert_array_equal(data["observations"][1:][cont],
                                   data["next_observations"][:-1][cont])
-    # terminal rows reach the goal; the next episode starts near (0.9, 0.9)
+    # terminal rows reach the goal; most episodes start near (0.9, 0.9), others anywhere or
+    # in the corner round the goal
     goal_dist = np.hypot(*(data["next_observations"][data["terminals"] > 0, :2] - 0.1).T)
     assert (goal_dist < 0.1).all()
     starts = data["observations"][1:][end[:-1], :2]
-    assert (np.abs(starts - 0.9) <= 0.1 + 1e-6).all()
+    near = (np.abs(starts - 0.9) <= 0.1 + 1e-6).all(axis=1)
+    assert 0.5 < near.mean() < 0.75
+    assert (starts[~near] < 0.35).all(axis=1).mean() > 0.3  # by the goal, past the disk
 
 
 def test_task_builds_a_valid_dataset():

@@ -104,6 +104,10 @@ class MQNCQRConfig:
     """Adam learning rate of log alpha."""
     target_entropy: float | None = None
     """Target entropy of the learned temperature; None means -|A|."""
+    backup_entropy: bool = True
+    """Subtract alpha log pi(a'|s') in the TD target (eq. 18). Off, the critic learns the
+    distribution of the return itself; on an episodic task the soft bonus can make never
+    reaching a terminal goal worth more than reaching it (measured on PointMass)."""
     diagnostics_batch: int = 32
     """Samples of each minibatch used for the SPEC 5 diagnostics (0 turns them off)."""
 
@@ -221,8 +225,8 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
     z_next = critic.quantiles(state.target_critic_params, batch.next_obs, next_action, targ)
     z_next = jnp.min(z_next, axis=0)  # [B, N']
     not_done = (1.0 - batch.dones)[:, None]  # [B, 1]
-    target = batch.rewards[:, None] + config.gamma * not_done * (
-        z_next - alpha * next_logp[:, None])  # [B, N']
+    soft_bonus = alpha * next_logp[:, None] if config.backup_entropy else 0.0  # [B, 1]
+    target = batch.rewards[:, None] + config.gamma * not_done * (z_next - soft_bonus)  # [B, N']
     target = jax.lax.stop_gradient(target)
 
     # ---- actions for the conservative penalty (never differentiated) ----

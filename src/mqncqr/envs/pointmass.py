@@ -63,10 +63,13 @@ class PointMass:
         goal = np.broadcast_to(np.asarray(self.goal, np.float32), pos.shape)
         return np.concatenate([pos, goal], axis=-1).astype(np.float32)  # [n, 4]
 
-    def reset(self, n: int, rng: np.random.Generator):
+    def reset(self, n: int, rng: np.random.Generator, positions=None):
+        """n episodes near `start` (+- start_noise), or at the given [n, 2] positions."""
         self._rng = rng
         self._pos = (np.asarray(self.start)
                      + rng.uniform(-self.start_noise, self.start_noise, (n, 2)))
+        if positions is not None:
+            self._pos = np.clip(np.asarray(positions, np.float64).reshape(n, 2), 0.0, 1.0)
         self._t = np.zeros(n, np.int64)
         return self.observe(self._pos)
 
@@ -125,12 +128,18 @@ class RoutePolicy:
 
 def make_dataset(size: int = 20_000, seed: int = 0, env: PointMass | None = None,
                  route_probs=(0.4, 0.3, 0.3), noise_range=(0.1, 0.6), random_action_prob=0.1,
-                 start_noise: float = 0.1):
+                 start_noise: float = 0.1, uniform_start_prob: float = 0.25,
+                 goal_start_prob: float = 0.15):
     """Offline data from scripted behaviour covering the straight route and both detours.
 
-    Each episode picks a route (straight to the goal, or via a jittered waypoint beside the
-    disk), then follows it with Gaussian action noise of a per-episode scale drawn from
-    `noise_range` and a uniformly random action with probability `random_action_prob`.
+    Each episode starts near (0.9, 0.9) (+- `start_noise`), or with probability
+    `uniform_start_prob` anywhere in the square, or with probability `goal_start_prob` in
+    the corner square [0, 0.35]^2 round the goal (so that states off the routes are in the
+    data: without them the critic took the walls and the corner next to the goal for the goal
+    itself, and a deterministic policy got stuck there). It then picks a route (straight to
+    the goal, or via a jittered waypoint beside the disk), then follows it with Gaussian
+    action noise of a per-episode scale drawn from `noise_range` and a uniformly random action
+    with probability `random_action_prob`.
     Deterministic given the seed. Returns D4RL-form numpy arrays (observations, actions,
     rewards, next_observations, terminals, timeouts, plus `hits` and `routes` per row);
     each episode's steps are consecutive rows.
@@ -148,7 +157,12 @@ def make_dataset(size: int = 20_000, seed: int = 0, env: PointMass | None = None
         waypoint = waypoint + rng.uniform(-0.1, 0.1, (n, 2))
         behaviour = RoutePolicy(env, np.where(route[:, None] == 0, np.nan, waypoint))
         noise = rng.uniform(*noise_range, n)
-        obs = env.reset(n, rng)
+        start = env.reset(n, rng)[:, :2]
+        kind = rng.random(n)
+        start = np.where((kind < uniform_start_prob)[:, None], rng.uniform(0, 1, (n, 2)), start)
+        by_goal = (kind >= uniform_start_prob) & (kind < uniform_start_prob + goal_start_prob)
+        start = np.where(by_goal[:, None], rng.uniform(0, 0.35, (n, 2)), start)
+        obs = env.reset(n, rng, start)
         alive = np.ones(n, bool)
         steps = []
         for _ in range(env.max_steps):
