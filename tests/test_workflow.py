@@ -208,6 +208,9 @@ def test_unwritable_output_directory(tmp_path, capsys):
     (["train", "--resume", "--out", "x", "--risk", "neutral"], "only --steps and --no-progress"),
     (["evaluate", "/nonexistent/run"], "not found"),
     (["plot", "/nonexistent/run"], "not found"),
+    (["plot"], "the following arguments are required"),
+    (["evaluate", "x", "--episodes", "abc"], "invalid int value"),
+    (["evaluate", "x", "--checkpoint", "middle"], "invalid choice"),
 ])
 def test_resume_evaluate_plot_errors(argv, needle, capsys):
     code, _, err = run_cli(argv, capsys)

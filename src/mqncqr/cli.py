@@ -32,6 +32,13 @@ class CliError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors as one line (CliError) instead of usage text."""
+
+    def error(self, message):
+        raise CliError(f"{self.prog}: {message} (see {self.prog} --help)")
+
+
 def _fail(message: str) -> int:
     print(f"mqncqr: error: {message}", file=sys.stderr)
     return 2
@@ -114,7 +121,7 @@ def _resume(argv: list[str]) -> int:
     from mqncqr.tasks import get_task
     from mqncqr.train import RunArgs, train
 
-    parser = argparse.ArgumentParser(prog="mqncqr train --resume", add_help=False)
+    parser = _Parser(prog="mqncqr train --resume", add_help=False)
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--out")
     parser.add_argument("--steps", type=int)
@@ -159,7 +166,7 @@ def cmd_bench(argv: list[str]) -> int:
     from mqncqr import bench
     from mqncqr.io import write_json_atomic
 
-    parser = argparse.ArgumentParser(prog="mqncqr bench",
+    parser = _Parser(prog="mqncqr bench",
                                      description="Throughput of the training step.")
     parser.add_argument("--json", help="also write the results to this JSON file")
     parser.add_argument("--cases", nargs="*", default=list(bench.CASES),
@@ -194,7 +201,7 @@ def cmd_evaluate(argv: list[str]) -> int:
 
     from mqncqr.train import evaluate_run
 
-    parser = argparse.ArgumentParser(prog="mqncqr evaluate",
+    parser = _Parser(prog="mqncqr evaluate",
                                      description="Evaluate a run's policy (SPEC 5 metrics).")
     parser.add_argument("run_dir", help="a run directory written by `mqncqr train`")
     parser.add_argument("--episodes", type=int, default=100, help="evaluation episodes")
@@ -210,7 +217,7 @@ def cmd_evaluate(argv: list[str]) -> int:
 def cmd_plot(argv: list[str]) -> int:
     from mqncqr.plots import plot_runs
 
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="mqncqr plot", description="Figures of one or several runs (PNG): learning "
         "curves, final return histogram, learned quantiles, Z tails, crossing ratio.")
     parser.add_argument("run_dirs", nargs="+", help="run directories written by mqncqr train")

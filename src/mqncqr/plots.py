@@ -191,7 +191,8 @@ def quantile_functions(runs: list[RunRecord], out: Path, states: int = 4) -> Pat
     trained = [r for r in runs if (r.path / "checkpoints" / "last.msgpack").is_file()]
     if not trained:
         return None
-    fig, axes = plt.subplots(1, states, figsize=(3.6 * states, 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, states, figsize=(3.8 * states, 3.6), squeeze=False,
+                             layout="constrained")
     for run in trained:
         algo, config, run_args, state, task, _ = _load_policy_and_task(run)
         if algo.quantiles is None:

@@ -64,17 +64,26 @@ def _pointmass() -> Task:
         return from_transitions(data, source="built-in:pointmass", metadata=meta)
 
     config = POINTMASS_CONFIG
-    run = (("steps", 5000), ("eval_every", 1000), ("eval_episodes", 50),
-           ("final_episodes", 100))
+    run = (("steps", 12_000), ("eval_every", 1000), ("eval_episodes", 50),
+           ("final_episodes", 100), ("checkpoint_every", 1000))
     return Task("pointmass", make_dataset, pointmass.PointMass, 100, 20_000,
                 config_overrides=config, run_overrides=run)
 
 
-# Light enough for the 5-minute default on a 2-core CPU (see docs/results/pointmass_*.md).
+# Light enough for the 5-minute default on a 2-core CPU; each choice was measured
+# (docs/pointmass.md, docs/results/pointmass_exploration/):
+# * penalty none: the data covers every action, and every active `cql` penalty tried
+#   distorted the learned tail (w = 1 with Lagrange: critic CVaR_0.1 -65 vs Monte Carlo -17;
+#   a quickly decaying multiplier erased it for good; w = 0.01 fixed: -33 vs -17);
+# * backup_entropy off: the soft bonus made lingering by the goal worth more than reaching
+#   it (the critic read Z > 0 in the corner although every reward is <= -0.1);
+# * faster critic (lr 1e-3, target rate 0.02): the tail reaches the start state in time.
 POINTMASS_CONFIG = (("hidden", 64), ("actor_hidden", 64), ("n_quantiles", 16),
-                    ("n_target_quantiles", 16), ("n_risk_quantiles", 16), ("batch_size", 256),
-                    ("num_penalty_actions", 4), ("grid_size", 4), ("min_z_weight", 1.0),
-                    ("actor_lr", 3e-4))
+                    ("n_target_quantiles", 16), ("n_risk_quantiles", 16), ("batch_size", 128),
+                    ("penalty", "none"), ("backup_entropy", False), ("critic_lr", 1e-3),
+                    ("target_update_rate", 0.02), ("actor_lr", 3e-4),
+                    ("num_penalty_actions", 2), ("grid_size", 2), ("min_z_weight", 1.0),
+                    ("lagrange_lr", 1e-2))
 
 BUILTIN = ("pointmass", "two-paths", "two-paths-L")
 
