@@ -25,8 +25,10 @@ CASES = {
     # the released code's settings: hopper sizes, batch 256, N = N' = 32, hidden 256,
     # 30 penalty actions, twin critics, Lagrange on, released MQN (bottom, count, ReLU)
     "mqn-cqr-cql": dict(anchor="bottom", gap_weight="count", nonneg="relu", penalty="cql"),
-    # the project's default MQN (median, width, softplus) with the same penalty
-    "mqn-cqr-cql-default": dict(penalty="cql"),
+    # the documented faster configuration (SPEC 7's mqn-cqr-cql-fast): the project's default
+    # MQN (median, width, softplus), whose penalty reads its single tau_c through a small grid
+    # of 8 cells instead of the full sorted set of 32 fractions
+    "mqn-cqr-cql-fast": dict(penalty="cql"),
     "mqn-cqr-paper": dict(anchor="bottom", gap_weight="count", nonneg="relu", penalty="paper"),
     "mqn-cqr-paper-default": dict(penalty="paper"),
 }
