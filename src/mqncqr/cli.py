@@ -115,11 +115,8 @@ def _print_summary(algo, config, run, summary, out) -> None:
 
 def _resume(argv: list[str]) -> int:
     """`train --resume --out DIR [--steps N] [--no-progress]`: continue with the saved config."""
-    import json
-
-    from mqncqr.algos import get_algorithm
     from mqncqr.tasks import get_task
-    from mqncqr.train import RunArgs, train
+    from mqncqr.train import read_run_config, train
 
     parser = _Parser(prog="mqncqr train --resume", add_help=False)
     parser.add_argument("--resume", action="store_true")
@@ -133,16 +130,9 @@ def _resume(argv: list[str]) -> int:
     if not known.out:
         raise CliError("--resume needs --out RUN_DIR, the run to continue")
     out = Path(known.out)
-    config_path = out / "config.json"
-    if not config_path.is_file():
-        raise CliError(f"{config_path} not found: nothing to resume in {out}")
-    try:
-        saved = json.loads(config_path.read_text())
-        algo = get_algorithm(saved["algo"])
-        config = algo.config_cls(**saved["config"])
-        run = RunArgs(**{**saved["run"], "preset": tuple(saved["run"].get("preset", ()))})
-    except (json.JSONDecodeError, KeyError, TypeError) as err:
-        raise CliError(f"{config_path} is malformed: {err}") from None
+    if not (out / "config.json").is_file():
+        raise CliError(f"{out / 'config.json'} not found: nothing to resume in {out}")
+    algo, config, run, _ = read_run_config(out)
     run = dataclasses.replace(run, steps=known.steps or run.steps,
                               progress=run.progress and not known.no_progress)
     task = get_task(run.dataset)

@@ -343,21 +343,16 @@ def _progress_bar(run: RunArgs, initial: int = 0):
 CHECKPOINTS = ("last", "best")
 
 
-def load_run(run_dir: str | Path, checkpoint: str = "last"):
-    """(algo, config, run args, state, loop) of a run directory's `last` or `best` checkpoint.
+def read_run_config(run_dir: str | Path):
+    """(algo, config, run args, dataset dims) saved in RUN_DIR/config.json.
 
-    Raises ValueError with the file and the problem when something is missing or malformed.
+    Raises ValueError naming the file when it is missing or malformed.
     """
     from mqncqr.algos import get_algorithm
 
-    if checkpoint not in CHECKPOINTS:
-        raise ValueError(f"--checkpoint must be one of {CHECKPOINTS}, got {checkpoint!r}")
-    run_dir = Path(run_dir)
-    config_path = run_dir / "config.json"
-    path = run_dir / "checkpoints" / f"{checkpoint}.msgpack"
-    for p in (config_path, path):
-        if not p.is_file():
-            raise ValueError(f"{p} not found: is {run_dir} a run directory?")
+    config_path = Path(run_dir) / "config.json"
+    if not config_path.is_file():
+        raise ValueError(f"{config_path} not found: is {run_dir} a run directory?")
     try:
         saved = json.loads(config_path.read_text())
         algo = get_algorithm(saved["algo"])
@@ -366,6 +361,20 @@ def load_run(run_dir: str | Path, checkpoint: str = "last"):
         dims = saved["dataset"]["obs_dim"], saved["dataset"]["act_dim"]
     except (json.JSONDecodeError, KeyError, TypeError) as err:
         raise ValueError(f"{config_path} is malformed: {err}") from None
+    return algo, config, run, dims
+
+
+def load_run(run_dir: str | Path, checkpoint: str = "last"):
+    """(algo, config, run args, state, loop) of a run directory's `last` or `best` checkpoint.
+
+    Raises ValueError with the file and the problem when something is missing or malformed.
+    """
+    if checkpoint not in CHECKPOINTS:
+        raise ValueError(f"--checkpoint must be one of {CHECKPOINTS}, got {checkpoint!r}")
+    path = Path(run_dir) / "checkpoints" / f"{checkpoint}.msgpack"
+    algo, config, run, dims = read_run_config(run_dir)
+    if not path.is_file():
+        raise ValueError(f"{path} not found: is {run_dir} a run directory?")
     template = algo.init(config, *dims, jax.random.PRNGKey(0))
     state, loop = load_checkpoint(path, template)
     return algo, config, run, state, loop
