@@ -13,7 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mqncqr.algos import mqn_cqr
-from mqncqr.algos.mqn_cqr import Batch, MQNCQRConfig, soft_update
+from mqncqr.algos.common import soft_update
+from mqncqr.algos.mqn_cqr import Batch, MQNCQRConfig
 
 OBS_DIM, ACT_DIM, BATCH = 3, 2, 16
 TINY = dict(hidden=32, embed_dim=16, actor_hidden=32, n_quantiles=8, n_target_quantiles=8,

@@ -22,6 +22,7 @@ USAGE = """usage: mqncqr COMMAND [options]
 commands:
   train      train an algorithm on a dataset (no arguments: the built-in default)
   evaluate   evaluate a finished run's policy, writing RUN_DIR/evaluation.json
+  compare    every algorithm on every seed, then one results table and figure
   plot       figures of one or several runs (learning curves, returns, quantiles)
   presets    list the named hyperparameter presets
   bench      throughput of the training step (updates/s, GFLOP/s)
@@ -218,8 +219,40 @@ def cmd_plot(argv: list[str]) -> int:
     return 0
 
 
+def cmd_compare(argv: list[str]) -> int:
+    from mqncqr.algos import ALGORITHMS
+    from mqncqr.compare import compare, results_markdown
+    from mqncqr.train import RunArgs
+
+    parser = _Parser(
+        prog="mqncqr compare",
+        description="Train every algorithm on every seed with the same data, steps and "
+        "evaluation (finished runs are skipped, interrupted ones resume), then write "
+        "DIR/results.md, DIR/results.json and DIR/learning_curves.png.")
+    parser.add_argument("--algos", nargs="+", required=True,
+                        help=f"algorithms ({', '.join(ALGORITHMS)}; alias codac)")
+    parser.add_argument("--dataset", default=RunArgs.dataset, help="built-in dataset name")
+    parser.add_argument("--risk", default="cvar:0.1",
+                        help="risk measure for the algorithms that have one (default cvar:0.1)")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2],
+                        help="training seeds (default 0 1 2)")
+    parser.add_argument("--steps", type=int, help="updates per run (default: the task's)")
+    parser.add_argument("--out", required=True, help="folder for the runs and the results")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    args = parser.parse_args(argv)
+    results = compare(args.algos, args.dataset, args.risk, args.seeds, args.steps, args.out,
+                      progress=not args.no_progress, log=lambda m: print(m, flush=True),
+                      command=" ".join(["mqncqr", "compare", *argv]))
+    print(results_markdown(results), end="")
+    for name in ("results.md", "results.json"):
+        print(f"wrote {Path(args.out) / name}")
+    if results.get("figure"):
+        print(f"wrote {results['figure']}")
+    return 0
+
+
 COMMANDS = {"train": cmd_train, "evaluate": cmd_evaluate, "presets": cmd_presets,
-            "bench": cmd_bench, "plot": cmd_plot}
+            "bench": cmd_bench, "plot": cmd_plot, "compare": cmd_compare}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -65,3 +65,15 @@ def conservative_term(gaps, log_alpha_prime, weight: float, threshold: float):
         alpha_prime = jax.lax.stop_gradient(lagrange_alpha(log_alpha_prime))
         return jnp.sum(alpha_prime * (weight * gaps - threshold))
     return jnp.sum(weight * gaps)
+
+
+def vae_loss(reconstruction, action, mean, log_std, kl_weight: float = 0.5):
+    """BCQ / ORAAC behaviour-model loss: MSE(reconstruction, a) + kl_weight * KL(q(z|s,a)||N(0,1)).
+
+    reconstruction, action: [B, A]; mean, log_std: [B, L]. Both terms are means over every
+    element (BCQ's convention): KL = -0.5 mean(1 + 2 log_std - mean^2 - std^2).
+    Returns (loss, reconstruction term, KL term).
+    """
+    recon = jnp.mean((reconstruction - action) ** 2)
+    kl = -0.5 * jnp.mean(1.0 + 2.0 * log_std - mean**2 - jnp.exp(2.0 * log_std))
+    return recon + kl_weight * kl, recon, kl

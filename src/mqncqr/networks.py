@@ -224,3 +224,102 @@ def tanh_gaussian_log_prob(u, mean, log_std):
     # log(1 - tanh(u)^2) written stably as 2 (log 2 - u - softplus(-2u))
     log_det = 2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u))
     return jnp.sum(gauss - log_det, axis=-1)
+
+
+def tanh_gaussian_log_prob_of_action(action, mean, log_std, eps: float = 1e-5):
+    """log pi(a) of a given action in [-1, 1] (behaviour cloning): u = atanh(clip(a)).
+
+    Actions on the box edge are pulled in by `eps`, where atanh is finite.
+    """
+    u = jnp.arctanh(jnp.clip(action, -1.0 + eps, 1.0 - eps))  # [..., A]
+    return tanh_gaussian_log_prob(u, mean, log_std)
+
+
+class ScalarQ(nn.Module):
+    """Q(s, a): `layers` hidden ReLU layers, then one output (CQL's twin critics, 3 x 256)."""
+
+    hidden: int = 256
+    layers: int = 3
+
+    @nn.compact
+    def __call__(self, obs, act):  # obs [..., S], act [..., A] -> [...] (lead dims broadcast)
+        lead = jnp.broadcast_shapes(obs.shape[:-1], act.shape[:-1])
+        obs = jnp.broadcast_to(obs, lead + obs.shape[-1:])
+        act = jnp.broadcast_to(act, lead + act.shape[-1:])
+        h = jnp.concatenate([obs, act], axis=-1)  # [..., S+A]
+        for _ in range(self.layers):
+            h = nn.relu(nn.Dense(self.hidden)(h))  # [..., H]
+        return nn.Dense(1)(h)[..., 0]
+
+
+def ensemble_init(module: nn.Module, key, *example, ensemble: int = 2):
+    """Parameters of `ensemble` independent copies of `module`, stacked on a leading axis."""
+    return jax.vmap(lambda k: module.init(k, *example))(jax.random.split(key, ensemble))
+
+
+def ensemble_apply(module: nn.Module, params, *inputs):
+    """Every ensemble member on the same inputs. -> [E, ...]."""
+    return jax.vmap(lambda p: module.apply(p, *inputs))(params)
+
+
+class VAE(nn.Module):
+    """BCQ-style conditional VAE of the behaviour policy (ORAAC): (s, a) -> z -> a.
+
+    Encoder and decoder have two hidden ReLU layers; the decoder ends in tanh so decoded
+    actions lie in [-1, 1]. The encoder's log-std is clipped to [-4, 15] as in BCQ.
+    """
+
+    act_dim: int
+    latent_dim: int
+    hidden: tuple[int, ...] = (750, 750)
+
+    def setup(self):
+        self.encoder = [nn.Dense(h) for h in self.hidden]
+        self.encoder_mean = nn.Dense(self.latent_dim)
+        self.encoder_log_std = nn.Dense(self.latent_dim)
+        self.decoder = [nn.Dense(h) for h in self.hidden]
+        self.decoder_out = nn.Dense(self.act_dim)
+
+    def encode(self, obs, act):  # -> mean, log_std [..., L]
+        h = jnp.concatenate([obs, act], axis=-1)
+        for layer in self.encoder:
+            h = nn.relu(layer(h))
+        return self.encoder_mean(h), jnp.clip(self.encoder_log_std(h), -4.0, 15.0)
+
+    def decode(self, obs, latent):  # -> action [..., A]
+        h = jnp.concatenate([obs, latent], axis=-1)
+        for layer in self.decoder:
+            h = nn.relu(layer(h))
+        return jnp.tanh(self.decoder_out(h))
+
+    def __call__(self, obs, act, key):
+        """Reconstruction, latent mean and log-std (the training pass)."""
+        mean, log_std = self.encode(obs, act)
+        latent = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+        return self.decode(obs, latent), mean, log_std
+
+
+def vae_sample(vae: VAE, params, obs, key, clip: float = 0.5):
+    """Decoded behaviour actions with the latent ~ N(0, 1) clipped to +-clip (BCQ)."""
+    shape = obs.shape[:-1] + (vae.latent_dim,)
+    latent = jnp.clip(jax.random.normal(key, shape), -clip, clip)  # [..., L]
+    return vae.apply(params, obs, latent, method=VAE.decode)
+
+
+class PerturbationActor(nn.Module):
+    """ORAAC's actor: a = clip(a_vae + scale * tanh(f(s, a_vae)), -1, 1), f 400-300.
+
+    `scale` = lambda * max_action; actions are in [-1, 1], so max_action = 1.
+    """
+
+    act_dim: int
+    hidden: tuple[int, ...] = (400, 300)
+    scale: float = 0.25
+
+    @nn.compact
+    def __call__(self, obs, base_action):  # [..., S], [..., A] -> [..., A]
+        h = jnp.concatenate([obs, base_action], axis=-1)
+        for width in self.hidden:
+            h = nn.relu(nn.Dense(width)(h))
+        shift = self.scale * jnp.tanh(nn.Dense(self.act_dim)(h))  # [..., A], |shift| <= scale
+        return jnp.clip(base_action + shift, -1.0, 1.0)

@@ -37,7 +37,7 @@ class RunArgs:
     """What to train on and how long; the algorithm's own hyperparameters live in its config."""
 
     algo: str = "mqn-cqr"
-    """Algorithm: mqn-cqr or iqn-cqr (alias codac)."""
+    """Algorithm: mqn-cqr, iqn-cqr (alias codac), cql, oraac or bc."""
     dataset: str = "pointmass"
     """Built-in dataset name (pointmass, two-paths, two-paths-L)."""
     steps: int = 20_000
@@ -301,7 +301,7 @@ def train(algo: Algorithm, config, run: RunArgs, dataset: TransitionDataset, tas
                     bar.update(n)
                     speed = (done - first) / (time.perf_counter() - start)
                     post = {"upd/s": f"{speed:.0f}",
-                            "critic": f"{metrics['critic_loss']:.3g}"}
+                            "loss": f"{metrics.get('critic_loss', metrics['actor_loss']):.3g}"}
                     if last_eval is not None:
                         post["mean"] = f"{last_eval['mean_return']:.2f}"
                         post["worst0.1"] = f"{last_eval['worst_0.1_return']:.2f}"

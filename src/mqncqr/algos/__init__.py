@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 
-from mqncqr.algos import mqn_cqr
+from mqncqr.algos import bc, common, cql, mqn_cqr, oraac
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,6 +36,18 @@ ALGORITHMS = {
         "iqn-cqr", mqn_cqr.MQNCQRConfig, mqn_cqr.init, mqn_cqr.update, mqn_cqr.act,
         mqn_cqr.quantiles, defaults=(("critic", "iqn"),),
         description="the same update with an ordinary IQN critic (CODAC; Fig. 7 ablation)",
+    ),
+    "cql": Algorithm(
+        "cql", cql.CQLConfig, cql.init, cql.update, common.deterministic_action,
+        description="SAC with twin scalar Q networks and the CQL(H) penalty (risk-neutral)",
+    ),
+    "oraac": Algorithm(
+        "oraac", oraac.ORAACConfig, oraac.init, oraac.update, oraac.act, oraac.quantiles,
+        description="IQN critic, behaviour VAE and a perturbation actor maximising the risk",
+    ),
+    "bc": Algorithm(
+        "bc", bc.BCConfig, bc.init, bc.update, common.deterministic_action,
+        description="behaviour cloning of the tanh-Gaussian policy by maximum likelihood",
     ),
 }
 ALIASES = {"codac": "iqn-cqr", "mqncqr": "mqn-cqr"}

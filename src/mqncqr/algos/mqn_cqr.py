@@ -15,6 +15,13 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from mqncqr.algos.common import (
+    cql_penalty_actions,
+    deterministic_action,
+    soft_update,
+    target_entropy_of,
+    temperature_step,
+)
 from mqncqr.data.dataset import Batch
 from mqncqr.diagnostics import crossing_ratio, tail_means
 from mqncqr.fractions import SCHEMES, Fractions, fixed_fractions, sample_fractions
@@ -186,11 +193,6 @@ def init(config: MQNCQRConfig, obs_dim: int, act_dim: int, key) -> TrainState:
     )
 
 
-def soft_update(target, online, rate: float):
-    """target <- (1 - rate) target + rate online, leaf by leaf."""
-    return jax.tree.map(lambda t, o: (1.0 - rate) * t + rate * o, target, online)
-
-
 def penalty_fraction(config: MQNCQRConfig, key, pred: Fractions, lead: tuple) -> tuple:
     """The single fraction tau_c at which the penalty reads Z (one per update).
 
@@ -230,22 +232,15 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
     target = jax.lax.stop_gradient(target)
 
     # ---- actions for the conservative penalty (never differentiated) ----
-    m = config.num_penalty_actions
     if config.penalty == "cql":
-        random_action = jax.random.uniform(keys[3], (batch_size, m, act_dim), minval=-1, maxval=1)
-        random_logq = jnp.full((batch_size, m), -act_dim * math.log(2.0))
-        pi_action, pi_logp = tanh_gaussian_sample(
-            keys[4], *actor.apply(state.actor_params, batch.obs), num=m)  # [B, M, A], [B, M]
-        next_pi_action, next_pi_logp = tanh_gaussian_sample(
-            keys[5], *actor.apply(state.actor_params, batch.next_obs), num=m)
-        ood_action = jnp.concatenate([random_action, pi_action, next_pi_action], 1)  # [B, 3M, A]
-        ood_logq = jnp.concatenate([random_logq, pi_logp, next_pi_logp], axis=1)  # [B, 3M]
+        ood_action, ood_logq = cql_penalty_actions(
+            keys[3], actor, state.actor_params, batch.obs, batch.next_obs,
+            config.num_penalty_actions)  # [B, 3M, A], [B, 3M]
     else:
         ood_action, _ = tanh_gaussian_sample(
             keys[4], *actor.apply(state.actor_params, batch.obs), num=1)  # [B, 1, A]
+        ood_action = jax.lax.stop_gradient(ood_action)
         ood_logq = jnp.zeros(ood_action.shape[:2])
-    ood_action = jax.lax.stop_gradient(ood_action)
-    ood_logq = jax.lax.stop_gradient(ood_logq)
     ood_fractions, ood_index = penalty_fraction(config, keys[6], pred, ood_action.shape[:2])
 
     def critic_loss_fn(critic_params):
@@ -297,12 +292,8 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
     # ---- entropy temperature ----
     log_alpha, alpha_opt = state.log_alpha, state.alpha_opt
     if config.learn_alpha:
-        target_entropy = (-float(act_dim) if config.target_entropy is None
-                          else config.target_entropy)
-        entropy_gap = jax.lax.stop_gradient(logp + target_entropy)
-        alpha_grad = jax.grad(lambda la: -jnp.mean(la * entropy_gap))(log_alpha)
-        alpha_update, alpha_opt = alpha_tx.update(alpha_grad, alpha_opt)
-        log_alpha = optax.apply_updates(log_alpha, alpha_update)
+        log_alpha, alpha_opt = temperature_step(log_alpha, alpha_opt, alpha_tx, logp,
+                                                target_entropy_of(config, act_dim))
 
     rate = config.target_update_rate
     new_state = TrainState(
@@ -350,10 +341,7 @@ def critic_diagnostics(critic: Critic, critic_params, batch: Batch, key) -> dict
                 z_high=z_high, q_data=z_mean, q_random=jnp.mean(z_rand))
 
 
-def act(config: MQNCQRConfig, state: TrainState, obs):
-    """Deterministic action tanh(mean) for evaluation. obs [..., S] -> [..., A]."""
-    mean, _ = TanhGaussianActor(state.act_dim, config.actor_hidden).apply(state.actor_params, obs)
-    return jnp.tanh(mean)
+act = deterministic_action
 
 
 def quantiles(config: MQNCQRConfig, state: TrainState, obs, action, fractions: Fractions):

@@ -1,0 +1,212 @@
+"""CQL (Kumar et al. 2020): SAC with twin scalar Q networks and the CQL(H) penalty of
+SPEC 2.4 on Q. Risk-neutral by nature: it learns the expected return only.
+
+Read top to bottom: config -> state -> critic loss (TD + penalty) -> Lagrange -> actor
+(SAC) -> temperature -> soft target update. It shares the penalty's actions, the gap
+and the Lagrange rule with MQN-CQR, so the two differ only in the critic.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from mqncqr.algos.common import (
+    cql_penalty_actions,
+    soft_update,
+    target_entropy_of,
+    temperature_step,
+)
+from mqncqr.algos.mqn_cqr import TrainState
+from mqncqr.data.dataset import Batch
+from mqncqr.losses import conservative_term, cql_gap, lagrange_alpha, lagrange_loss
+from mqncqr.networks import (
+    ScalarQ,
+    TanhGaussianActor,
+    ensemble_apply,
+    ensemble_init,
+    tanh_gaussian_sample,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class CQLConfig:
+    """Every hyperparameter of CQL(H); the shared ones default as in MQN-CQR."""
+
+    hidden: int = 256
+    """Hidden width of each Q network."""
+    q_layers: int = 3
+    """Hidden layers of each Q network (3 x 256, SPEC 3)."""
+    actor_hidden: int = 256
+    """Actor hidden width (two layers)."""
+    gamma: float = 0.99
+    """Discount factor."""
+    target_update_rate: float = 5e-3
+    """Soft target update rate (Polyak)."""
+    critic_lr: float = 3e-4
+    """Q networks' Adam learning rate."""
+    actor_lr: float = 3e-5
+    """Actor Adam learning rate."""
+    batch_size: int = 256
+    """Minibatch size B."""
+    min_z_weight: float = 10.0
+    """Weight w of the CQL(H) penalty (the name is shared with MQN-CQR)."""
+    lagrange_threshold: float = 10.0
+    """Lagrange threshold; <= 0 turns the Lagrange multiplier off (fixed weight w)."""
+    lagrange_lr: float = 3e-4
+    """Adam learning rate of log alpha'."""
+    num_penalty_actions: int = 10
+    """Actions per source (uniform, pi(s), pi(s')); 3x this many per state."""
+    learn_alpha: bool = True
+    """Learn the entropy temperature (else keep it fixed at `alpha`)."""
+    alpha: float = 0.2
+    """Entropy temperature: the fixed value, or the initial value when learned."""
+    alpha_lr: float = 3e-4
+    """Adam learning rate of log alpha."""
+    target_entropy: float | None = None
+    """Target entropy of the learned temperature; None means -|A|."""
+    backup_entropy: bool = True
+    """Subtract alpha log pi(a'|s') in the TD target (soft Q-learning)."""
+    diagnostics_batch: int = 32
+    """Samples of each minibatch used for Q of data vs random actions (0 turns them off)."""
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first bad field."""
+        for name in ("hidden", "q_layers", "actor_hidden", "batch_size", "num_penalty_actions"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be at least 1")
+        for name in ("critic_lr", "actor_lr", "lagrange_lr", "alpha_lr", "alpha"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be positive")
+        if not 0 <= self.gamma <= 1:
+            raise ValueError(f"gamma={self.gamma} must lie in [0, 1]")
+        if not 0 < self.target_update_rate <= 1:
+            raise ValueError(f"target_update_rate={self.target_update_rate} must lie in (0, 1]")
+
+    @property
+    def q_net(self) -> ScalarQ:
+        return ScalarQ(self.hidden, self.q_layers)
+
+
+def _optimizers(config: CQLConfig):
+    return (optax.adam(config.actor_lr), optax.adam(config.critic_lr),
+            optax.adam(config.alpha_lr), optax.adam(config.lagrange_lr))
+
+
+def init(config: CQLConfig, obs_dim: int, act_dim: int, key) -> TrainState:
+    """Fresh parameters; twin Q networks stacked on a leading axis, targets exact copies."""
+    config.validate()
+    actor_key, critic_key = jax.random.split(key)
+    actor_params = TanhGaussianActor(act_dim, config.actor_hidden).init(
+        actor_key, jnp.zeros((1, obs_dim)))
+    q_params = ensemble_init(config.q_net, critic_key, jnp.zeros((1, obs_dim)),
+                             jnp.zeros((1, act_dim)))
+    actor_tx, critic_tx, alpha_tx, lagrange_tx = _optimizers(config)
+    log_alpha = jnp.asarray(math.log(config.alpha), jnp.float32)
+    log_alpha_prime = jnp.asarray(0.0, jnp.float32)
+    copy = lambda tree: jax.tree.map(jnp.array, tree)  # noqa: E731
+    return TrainState(
+        actor_params=actor_params, critic_params=q_params, target_critic_params=copy(q_params),
+        target_actor_params={}, actor_opt=actor_tx.init(actor_params),
+        critic_opt=critic_tx.init(q_params), log_alpha=log_alpha,
+        alpha_opt=alpha_tx.init(log_alpha), log_alpha_prime=log_alpha_prime,
+        lagrange_opt=lagrange_tx.init(log_alpha_prime), step=jnp.asarray(0, jnp.int32),
+        act_dim=act_dim,
+    )
+
+
+def penalty_gaps(config: CQLConfig, q_params, obs, actions, ood_action, ood_logq):
+    """CQL(H) gap per Q network (SPEC 2.4) and Q of the dataset actions.
+
+    obs [B, S], actions [B, A], ood_action [B, M, A], ood_logq [B, M] -> gaps [E], q [E, B].
+    """
+    q = ensemble_apply(config.q_net, q_params, obs, actions)  # [E, B]
+    q_ood = ensemble_apply(config.q_net, q_params, obs[:, None, :], ood_action)  # [E, B, M]
+    gaps = jax.vmap(cql_gap, in_axes=(0, None, 0))(q_ood, ood_logq, q[..., None])  # [E]
+    return gaps, q
+
+
+def update(config: CQLConfig, state: TrainState, batch: Batch, key):
+    """One CQL update: Q networks, Lagrange, actor, temperature, targets. Pure; jit it."""
+    q_net = config.q_net
+    act_dim = batch.actions.shape[1]
+    actor = TanhGaussianActor(act_dim, config.actor_hidden)
+    actor_tx, critic_tx, alpha_tx, lagrange_tx = _optimizers(config)
+    keys = jax.random.split(key, 4)
+    alpha = jnp.exp(state.log_alpha) if config.learn_alpha else jnp.asarray(config.alpha)
+
+    # ---- TD target: min over the twin target Q networks ----
+    next_action, next_logp = tanh_gaussian_sample(
+        keys[0], *actor.apply(state.actor_params, batch.next_obs))  # [B, A], [B]
+    q_next = jnp.min(ensemble_apply(q_net, state.target_critic_params, batch.next_obs,
+                                    next_action), axis=0)  # [B]
+    soft_bonus = alpha * next_logp if config.backup_entropy else 0.0
+    target = jax.lax.stop_gradient(
+        batch.rewards + config.gamma * (1.0 - batch.dones) * (q_next - soft_bonus))  # [B]
+    ood_action, ood_logq = cql_penalty_actions(
+        keys[1], actor, state.actor_params, batch.obs, batch.next_obs,
+        config.num_penalty_actions)  # [B, 3M, A], [B, 3M]
+
+    def critic_loss_fn(q_params):
+        gaps, q = penalty_gaps(config, q_params, batch.obs, batch.actions, ood_action, ood_logq)
+        td = jnp.mean((q - target[None]) ** 2, axis=1)  # [E]
+        penalty = conservative_term(gaps, state.log_alpha_prime, config.min_z_weight,
+                                    config.lagrange_threshold)
+        return jnp.sum(td) + penalty, (jnp.mean(td), gaps)
+
+    (critic_loss, (td_loss, gaps)), grads = jax.value_and_grad(
+        critic_loss_fn, has_aux=True)(state.critic_params)
+    updates, critic_opt = critic_tx.update(grads, state.critic_opt, state.critic_params)
+    q_params = optax.apply_updates(state.critic_params, updates)
+
+    # ---- Lagrange multiplier: from the value of the gap only ----
+    log_alpha_prime, lagrange_opt = state.log_alpha_prime, state.lagrange_opt
+    if config.lagrange_threshold > 0:
+        lag_grad = jax.grad(lagrange_loss)(log_alpha_prime, gaps, config.min_z_weight,
+                                          config.lagrange_threshold)
+        lag_update, lagrange_opt = lagrange_tx.update(lag_grad, lagrange_opt)
+        log_alpha_prime = optax.apply_updates(log_alpha_prime, lag_update)
+
+    # ---- actor (SAC): maximise min_k Q_k(s, a) minus the entropy cost ----
+    def actor_loss_fn(actor_params):
+        action, logp = tanh_gaussian_sample(keys[2], *actor.apply(actor_params, batch.obs))
+        q_pi = jnp.min(ensemble_apply(q_net, q_params, batch.obs, action), axis=0)  # [B]
+        return jnp.mean(alpha * logp - q_pi), (logp, jnp.mean(q_pi))
+
+    (actor_loss, (logp, q_policy)), actor_grads = jax.value_and_grad(
+        actor_loss_fn, has_aux=True)(state.actor_params)
+    actor_updates, actor_opt = actor_tx.update(actor_grads, state.actor_opt, state.actor_params)
+    actor_params = optax.apply_updates(state.actor_params, actor_updates)
+
+    log_alpha, alpha_opt = state.log_alpha, state.alpha_opt
+    if config.learn_alpha:
+        log_alpha, alpha_opt = temperature_step(log_alpha, alpha_opt, alpha_tx, logp,
+                                                target_entropy_of(config, act_dim))
+
+    new_state = state.replace(
+        actor_params=actor_params, critic_params=q_params,
+        target_critic_params=soft_update(state.target_critic_params, q_params,
+                                         config.target_update_rate),
+        actor_opt=actor_opt, critic_opt=critic_opt, log_alpha=log_alpha, alpha_opt=alpha_opt,
+        log_alpha_prime=log_alpha_prime, lagrange_opt=lagrange_opt, step=state.step + 1,
+    )
+    metrics = dict(critic_loss=critic_loss, td_loss=td_loss, cql_gap=jnp.mean(gaps),
+                   alpha_prime=lagrange_alpha(log_alpha_prime), actor_loss=actor_loss,
+                   risk_value=q_policy, entropy=-jnp.mean(logp), alpha=alpha,
+                   target_mean=jnp.mean(target))
+    if config.diagnostics_batch > 0:  # no quantiles: only Q of data vs random actions (Fig. 8)
+        head = jax.tree.map(lambda x: x[: config.diagnostics_batch], batch)
+        random_action = jax.random.uniform(keys[3], head.actions.shape, minval=-1, maxval=1)
+        first = jax.tree.map(lambda p: p[0], q_params)
+        metrics.update(q_data=jnp.mean(q_net.apply(first, head.obs, head.actions)),
+                       q_random=jnp.mean(q_net.apply(first, head.obs, random_action)))
+    return new_state, metrics
+
+
+def q_values(config: CQLConfig, state: TrainState, obs, action):
+    """Q of both networks. -> [2, ...]."""
+    return ensemble_apply(config.q_net, state.critic_params, obs, action)

@@ -1,0 +1,269 @@
+"""The baselines of SPEC 3 (CQL, O-RAAC, BC): their formulas against NumPy references and
+their bookkeeping (shared fractions, the actor's update period, config validation)."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mqncqr.algos import bc, cql, get_algorithm, oraac
+from mqncqr.data.dataset import Batch
+from mqncqr.losses import vae_loss
+from mqncqr.networks import (
+    VAE,
+    PerturbationActor,
+    ScalarQ,
+    TanhGaussianActor,
+    tanh_gaussian_log_prob_of_action,
+)
+
+OBS_DIM, ACT_DIM, BATCH = 3, 2, 8
+
+
+def _dense_layers(params) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Dense_0, Dense_1, ... of a flax parameter tree, in order, as NumPy arrays."""
+    layers = params["params"]
+    names = sorted(layers, key=lambda n: int(n.split("_")[-1]))
+    return [(np.asarray(layers[n]["kernel"], np.float64), np.asarray(layers[n]["bias"],
+                                                                     np.float64)) for n in names]
+
+
+def _mlp(layers, x):
+    """ReLU MLP with a linear last layer, in float64."""
+    for i, (w, b) in enumerate(layers):
+        x = x @ w + b
+        if i < len(layers) - 1:
+            x = np.maximum(x, 0.0)
+    return x
+
+
+# ---------------------------------------------------------------- O-RAAC: VAE and actor
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10**6), kl_weight=st.sampled_from([0.0, 0.5, 2.0]))
+def test_vae_loss_matches_numpy(seed, kl_weight):
+    rng = np.random.default_rng(seed)
+    recon, action = rng.uniform(-1, 1, (2, 5, 3))
+    mean, log_std = rng.normal(size=(5, 4)), rng.normal(scale=0.5, size=(5, 4))
+    mse = np.mean((recon - action) ** 2)
+    var = np.exp(log_std) ** 2
+    kl_per = 0.5 * (var + mean**2 - 1.0 - np.log(var))  # KL(N(m, s^2) || N(0, 1)) per element
+    total, got_recon, got_kl = vae_loss(jnp.asarray(recon), jnp.asarray(action),
+                                        jnp.asarray(mean), jnp.asarray(log_std), kl_weight)
+    np.testing.assert_allclose(float(got_recon), mse, rtol=1e-5)
+    np.testing.assert_allclose(float(got_kl), kl_per.mean(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(float(total), mse + kl_weight * kl_per.mean(), rtol=1e-5)
+
+
+def test_vae_kl_is_zero_exactly_at_the_prior():
+    zeros = jnp.zeros((4, 2))
+    _, _, kl = vae_loss(zeros, zeros, zeros, zeros)
+    assert float(kl) == 0.0
+
+
+@pytest.fixture(scope="module")
+def perturbation_net():
+    net = PerturbationActor(ACT_DIM, (16, 8), 0.25)
+    params = net.init(jax.random.PRNGKey(3), jnp.zeros((1, OBS_DIM)), jnp.zeros((1, ACT_DIM)))
+    # a large last layer drives tanh into saturation, where the bound is tight
+    params = jax.tree_util.tree_map_with_path(
+        lambda path, x: x * 40.0 if path[-2].key == "Dense_2" else x, params)
+    return net, params, jax.jit(net.apply)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10**6))
+def test_perturbation_is_bounded_and_matches_numpy(perturbation_net, seed):
+    net, params, apply = perturbation_net
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(BATCH, OBS_DIM)).astype(np.float32)
+    base = rng.uniform(-1, 1, (BATCH, ACT_DIM)).astype(np.float32)
+    got = np.asarray(apply(params, obs, base), np.float64)
+    shift = 0.25 * np.tanh(_mlp(_dense_layers(params), np.concatenate([obs, base], -1)))
+    np.testing.assert_allclose(got, np.clip(base + shift, -1, 1), atol=1e-5)
+    assert (np.abs(got - base) <= 0.25 + 1e-6).all()
+    assert (np.abs(got) <= 1.0).all()
+
+
+def test_vae_samples_respect_the_latent_clip_and_the_action_box():
+    vae = VAE(ACT_DIM, 2 * ACT_DIM, (16, 16))
+    obs, act = jnp.zeros((BATCH, OBS_DIM)), jnp.zeros((BATCH, ACT_DIM))
+    params = vae.init(jax.random.PRNGKey(0), obs, act, jax.random.PRNGKey(1))
+    assert vae.latent_dim == 4
+    latent = jnp.full((BATCH, 4), 100.0)  # what a clip of 0.5 must turn into 0.5
+    clipped = vae.apply(params, obs, jnp.clip(latent, -0.5, 0.5), method=VAE.decode)
+    from mqncqr.networks import vae_sample
+
+    sampled = vae_sample(vae, params, jnp.broadcast_to(obs[:1], (4096, OBS_DIM)),
+                         jax.random.PRNGKey(2), clip=0.5)
+    assert (np.abs(np.asarray(sampled)) <= 1).all()
+    assert np.isfinite(np.asarray(clipped)).all()
+
+
+def test_oraac_fractions_are_shared_across_the_batch_and_sorted():
+    fr = oraac.shared_fractions(jax.random.PRNGKey(0), 5, 32)
+    tau = np.asarray(fr.tau)
+    assert tau.shape == (5, 32)
+    assert (tau == tau[:1]).all()
+    assert (np.diff(tau[0]) > 0).all() and 0 < tau.min() and tau.max() < 1
+    np.testing.assert_allclose(np.asarray(fr.weights).sum(-1), 1.0, rtol=1e-6)
+
+
+TINY_ORAAC = dict(hidden=16, embed_dim=8, n_quantiles=8, n_target_quantiles=8,
+                  vae_hidden=(16, 16), perturb_hidden=(16, 8), batch_size=BATCH,
+                  diagnostics_batch=4)
+
+
+def _batch(seed: int) -> Batch:
+    rng = np.random.default_rng(seed)
+    return Batch(obs=jnp.asarray(rng.normal(size=(BATCH, OBS_DIM)), jnp.float32),
+                 actions=jnp.asarray(rng.uniform(-1, 1, (BATCH, ACT_DIM)), jnp.float32),
+                 rewards=jnp.asarray(rng.normal(size=BATCH), jnp.float32),
+                 next_obs=jnp.asarray(rng.normal(size=(BATCH, OBS_DIM)), jnp.float32),
+                 dones=jnp.asarray(rng.uniform(size=BATCH) < 0.2, jnp.float32))
+
+
+def _changed(a, b) -> bool:
+    return any(not np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b),
+                                                        strict=True))
+
+
+def test_oraac_moves_actor_and_targets_every_second_update():
+    config = oraac.ORAACConfig(**TINY_ORAAC)
+    state = oraac.init(config, OBS_DIM, ACT_DIM, jax.random.PRNGKey(0))
+    step = jax.jit(lambda s, b, k: oraac.update(config, s, b, k))
+    for i in range(4):
+        new, metrics = step(state, _batch(i), jax.random.PRNGKey(i))
+        policy_step = i % config.policy_every == 0
+        assert _changed(state.actor_params, new.actor_params) == policy_step
+        assert _changed(state.target_critic_params, new.target_critic_params) == policy_step
+        assert _changed(state.target_actor_params, new.target_actor_params) == policy_step
+        assert _changed(state.critic_params, new.critic_params)  # every update
+        assert _changed(state.vae_params, new.vae_params)
+        assert all(np.isfinite(float(v)) for v in metrics.values())
+        assert float(metrics["crossing_ratio"]) >= 0
+        state = new
+    assert step._cache_size() == 1
+
+
+def test_oraac_targets_start_as_copies_and_evaluation_is_in_the_box():
+    config = oraac.ORAACConfig(**TINY_ORAAC)
+    state = oraac.init(config, OBS_DIM, ACT_DIM, jax.random.PRNGKey(1))
+    for a, b in ((state.critic_params, state.target_critic_params),
+                 (state.actor_params, state.target_actor_params)):
+        assert not _changed(a, b)
+    action = np.asarray(oraac.act(config, state, jnp.ones((7, OBS_DIM))))
+    assert action.shape == (7, ACT_DIM) and (np.abs(action) <= 1).all()
+
+
+# ---------------------------------------------------------------- CQL
+
+@pytest.fixture(scope="module")
+def cql_setup():
+    config = cql.CQLConfig(hidden=16, actor_hidden=16, batch_size=BATCH, num_penalty_actions=3)
+    state = cql.init(config, OBS_DIM, ACT_DIM, jax.random.PRNGKey(0))
+    gaps = jax.jit(lambda p, *x: cql.penalty_gaps(config, p, *x))
+    return config, state, gaps
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10**6))
+def test_cql_penalty_matches_the_spec_reference(cql_setup, seed):
+    """gap_k = E_s[log sum_m exp(Q_k(s, a_m) - log q(a_m))] - E_(s,a)~D[Q_k(s, a)]."""
+    config, state, gaps_fn = cql_setup
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(BATCH, OBS_DIM)).astype(np.float32)
+    actions = rng.uniform(-1, 1, (BATCH, ACT_DIM)).astype(np.float32)
+    ood = rng.uniform(-1, 1, (BATCH, 9, ACT_DIM)).astype(np.float32)
+    logq = rng.normal(size=(BATCH, 9)).astype(np.float32)
+    gaps, q = gaps_fn(state.critic_params, obs, actions, ood, logq)
+    for k in range(2):
+        layers = _dense_layers(jax.tree.map(lambda p, k=k: p[k], state.critic_params))
+        q_data = _mlp(layers, np.concatenate([obs, actions], -1))[:, 0]  # [B]
+        lse = []
+        for b in range(BATCH):
+            values = [_mlp(layers, np.concatenate([obs[b], ood[b, m]]))[0] - logq[b, m]
+                      for m in range(9)]
+            top = max(values)
+            lse.append(top + math.log(sum(math.exp(v - top) for v in values)))
+        np.testing.assert_allclose(float(gaps[k]), np.mean(lse) - q_data.mean(), rtol=1e-4,
+                                   atol=1e-4)
+        np.testing.assert_allclose(np.asarray(q[k]), q_data, rtol=1e-4, atol=1e-5)
+
+
+def test_cql_q_network_has_three_hidden_layers_of_the_configured_width():
+    params = ScalarQ(256, 3).init(jax.random.PRNGKey(0), jnp.zeros((1, 11)), jnp.zeros((1, 3)))
+    shapes = [w.shape for w, _ in _dense_layers(params)]
+    assert shapes == [(14, 256), (256, 256), (256, 256), (256, 1)]
+
+
+def test_cql_update_is_jitted_once_and_logs_no_quantile_diagnostics(cql_setup):
+    config, state, _ = cql_setup
+    step = jax.jit(lambda s, b, k: cql.update(config, s, b, k))
+    for i in range(3):
+        state, metrics = step(state, _batch(i), jax.random.PRNGKey(i))
+    assert step._cache_size() == 1
+    assert {"q_data", "q_random", "cql_gap", "alpha_prime", "critic_loss"} <= set(metrics)
+    assert not {"crossing_ratio", "z_low", "z_mean", "z_high"} & set(metrics)
+    assert int(state.step) == 3
+
+
+# ---------------------------------------------------------------- BC
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10**6))
+def test_bc_log_likelihood_matches_numpy(seed):
+    """log pi(a) = sum_d log N(atanh a_d; mu_d, sigma_d) - log(1 - a_d^2)."""
+    rng = np.random.default_rng(seed)
+    mean, log_std = rng.normal(size=(2, 6, 3))
+    action = rng.uniform(-0.999, 0.999, (6, 3))
+    u = np.arctanh(action)
+    std = np.exp(log_std)
+    normal = -0.5 * ((u - mean) / std) ** 2 - np.log(std * np.sqrt(2 * np.pi))
+    want = (normal - np.log(1 - action**2)).sum(-1)
+    got = tanh_gaussian_log_prob_of_action(jnp.asarray(action), jnp.asarray(mean),
+                                           jnp.asarray(log_std))
+    np.testing.assert_allclose(np.asarray(got), want, rtol=2e-4, atol=2e-4)
+
+
+def test_bc_actions_on_the_box_edge_stay_finite_and_bc_learns_a_constant_action():
+    config = bc.BCConfig(actor_hidden=16, batch_size=BATCH, actor_lr=1e-2)
+    state = bc.init(config, OBS_DIM, ACT_DIM, jax.random.PRNGKey(0))
+    batch = _batch(0)._replace(actions=jnp.tile(jnp.array([[1.0, -0.4]]), (BATCH, 1)))
+    step = jax.jit(lambda s, b: bc.update(config, s, b, None))
+    for _ in range(300):
+        state, metrics = step(state, batch)
+    assert np.isfinite(float(metrics["actor_loss"]))
+    action = np.asarray(get_algorithm("bc").act(config, state, batch.obs))
+    np.testing.assert_allclose(action, np.asarray(batch.actions), atol=0.05)
+
+
+def test_bc_loss_is_the_negative_mean_log_likelihood():
+    actor = TanhGaussianActor(ACT_DIM, 8)
+    params = actor.init(jax.random.PRNGKey(0), jnp.zeros((1, OBS_DIM)))
+    batch = _batch(1)
+    mean, log_std = actor.apply(params, batch.obs)
+    want = -np.mean(np.asarray(tanh_gaussian_log_prob_of_action(batch.actions, mean, log_std)))
+    got = float(bc.bc_loss(actor, params, batch.obs, batch.actions, 1e-5))
+    assert got == pytest.approx(want, rel=1e-6)
+
+
+# ---------------------------------------------------------------- configs
+
+@pytest.mark.parametrize("algo,field,value", [
+    ("cql", "q_layers", 0), ("cql", "critic_lr", 0.0), ("cql", "gamma", 1.5),
+    ("oraac", "perturbation", -0.1), ("oraac", "risk", "cvar:2"), ("oraac", "policy_every", 0),
+    ("oraac", "vae_hidden", ()), ("bc", "actor_lr", -1.0), ("bc", "action_eps", 0.0),
+])
+def test_baseline_config_validation_names_the_field(algo, field, value):
+    import dataclasses
+
+    config = dataclasses.replace(get_algorithm(algo).default_config(), **{field: value})
+    with pytest.raises(ValueError, match=field if field != "risk" else "eta|cvar"):
+        config.validate()

@@ -1,0 +1,102 @@
+"""`mqncqr compare`: result files with the expected rows, finished runs skipped, and
+directories from another configuration refused."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from mqncqr.cli import main
+from mqncqr.compare import compare
+
+STEPS = 200
+
+
+@pytest.fixture(scope="module")
+def tiny_compare(tmp_path_factory):
+    out = tmp_path_factory.mktemp("compare")
+    log = []
+    results = compare(["bc", "cql"], "two-paths", "cvar:0.1", [0, 1], STEPS, out,
+                      progress=False, log=log.append)
+    return out, results, log
+
+
+def test_compare_writes_both_result_files_with_one_row_per_algorithm(tiny_compare):
+    out, results, log = tiny_compare
+    assert len(log) == 4 and all("training" in line for line in log)
+    saved = json.loads((out / "results.json").read_text())
+    assert [row["algo"] for row in saved["rows"]] == ["bc", "cql"]
+    for row in saved["rows"]:
+        assert row["runs"] == 2 and row["seeds"] == [0, 1]
+        for key in ("mean_return", "worst_0.1_return", "violation_ratio"):
+            assert set(row[key]) == {"mean", "std"}
+        assert row["normalized_mean"] is None  # two-paths has no reference scores
+        runs = [r for r in saved["runs"] if r["algo"] == row["algo"]]
+        values = [r["worst_0.1_return"] for r in runs]
+        assert row["worst_0.1_return"]["mean"] == pytest.approx(np.mean(values))
+        assert row["worst_0.1_return"]["std"] == pytest.approx(np.std(values, ddof=1))
+        for r in runs:  # the row is built from the runs' own summaries
+            summary = json.loads((out / "runs" / f"{r['algo']}-seed{r['seed']}" /
+                                  "summary.json").read_text())
+            assert summary["steps"] == STEPS
+            assert summary["final"]["worst_0.1_return"] == r["worst_0.1_return"]
+    md = (out / "results.md").read_text()
+    table = [line for line in md.splitlines() if line.startswith("| bc |")
+             or line.startswith("| cql |")]
+    assert len(table) == 2 + 4  # summary rows, then one row per run
+    assert (out / "learning_curves.png").stat().st_size > 1000
+
+
+def test_a_second_compare_skips_the_finished_runs(tiny_compare):
+    out, results, _ = tiny_compare
+    stamps = {p: p.stat().st_mtime_ns for p in out.glob("runs/*/summary.json")}
+    log = []
+    again = compare(["bc", "cql"], "two-paths", "cvar:0.1", [0, 1], STEPS, out,
+                    progress=False, log=log.append)
+    assert len(log) == 4 and all("skipped" in line for line in log)
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    assert again["rows"] == results["rows"]
+
+
+def test_compare_resumes_an_interrupted_run_and_restarts_one_that_saved_nothing(tiny_compare,
+                                                                                tmp_path):
+    out, results, _ = tiny_compare
+    import shutil
+
+    shutil.copytree(out / "runs", tmp_path / "runs")
+    (tmp_path / "runs" / "bc-seed0" / "summary.json").unlink()  # as if stopped near the end
+    early = tmp_path / "runs" / "bc-seed1"
+    shutil.rmtree(early / "checkpoints")  # as if killed before its first checkpoint
+    (early / "summary.json").unlink()
+    log = []
+    again = compare(["bc"], "two-paths", "cvar:0.1", [0, 1], STEPS, tmp_path, progress=False,
+                    log=log.append)
+    assert "resuming" in log[0] and "training" in log[1]
+    # both reproduce the first compare exactly: the same seeds give the same numbers
+    assert again["rows"][0] == results["rows"][0]
+
+
+def test_compare_refuses_a_directory_made_with_other_settings(tiny_compare):
+    out, _, _ = tiny_compare
+    with pytest.raises(ValueError, match="finished 200 steps but --steps is 300"):
+        compare(["bc"], "two-paths", "cvar:0.1", [0], 300, out, progress=False,
+                log=lambda m: None)
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["--algos", "nope", "--out", "x"], "unknown algorithm"),
+    (["--algos", "bc", "bc", "--out", "x"], "repeats"),
+    (["--algos", "bc", "--seeds", "1", "1", "--out", "x"], "repeats"),
+    (["--algos", "bc", "--risk", "cvar:3", "--out", "x"], "eta"),
+    (["--algos", "bc", "--dataset", "nowhere", "--out", "x"], "unknown dataset"),
+    (["--algos", "bc", "--steps", "0", "--out", "x"], "steps"),
+    (["--algos", "bc"], "--out"),
+])
+def test_compare_cli_errors_are_one_line(argv, needle, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["compare", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "x").exists()
