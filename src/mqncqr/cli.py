@@ -49,7 +49,7 @@ def cmd_train(argv: list[str]) -> int:
     from mqncqr.algos import get_algorithm
     from mqncqr.algos.presets import apply_presets
     from mqncqr.tasks import get_task
-    from mqncqr.train import RunArgs, train
+    from mqncqr.train import RunArgs, train, train_seeds
 
     if "--resume" in argv:
         return _resume(argv)
@@ -82,10 +82,20 @@ def cmd_train(argv: list[str]) -> int:
     config.validate()
     dataset = task.make_dataset(run.dataset_size or task.default_size, run.dataset_seed)
     risk = getattr(config, "risk", "neutral").replace(":", "")
-    out = Path(run.out) if run.out else Path("runs") / (
-        f"{run.dataset}-{algo.name}-{risk}-seed{run.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
-    _, summary = train(algo, config, run, dataset, task, out)
-    _print_summary(algo, config, run, summary, out)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    if not run.seeds:
+        out = Path(run.out) if run.out else Path("runs") / (
+            f"{run.dataset}-{algo.name}-{risk}-seed{run.seed}-{stamp}")
+        _, summary = train(algo, config, run, dataset, task, out)
+        _print_summary(algo, config, run, summary, out)
+        return 0
+    root = Path(run.out) if run.out else Path("runs") / (
+        f"{run.dataset}-{algo.name}-{risk}-seeds{'-'.join(map(str, run.seeds))}-{stamp}")
+    runs = [dataclasses.replace(run, seed=s, seeds=(), out=str(root / f"seed{s}"))
+            for s in run.seeds]
+    _, summaries = train_seeds(algo, config, runs, dataset, task, [r.out for r in runs])
+    for r, summary in zip(runs, summaries, strict=True):
+        _print_summary(algo, config, r, summary, Path(r.out))
     return 0
 
 
@@ -117,7 +127,7 @@ def _print_summary(algo, config, run, summary, out) -> None:
 def _resume(argv: list[str]) -> int:
     """`train --resume --out DIR [--steps N] [--no-progress]`: continue with the saved config."""
     from mqncqr.tasks import get_task
-    from mqncqr.train import read_run_config, train
+    from mqncqr.train import read_run_config, train_seeds
 
     parser = _Parser(prog="mqncqr train --resume", add_help=False)
     parser.add_argument("--resume", action="store_true")
@@ -131,15 +141,23 @@ def _resume(argv: list[str]) -> int:
     if not known.out:
         raise CliError("--resume needs --out RUN_DIR, the run to continue")
     out = Path(known.out)
-    if not (out / "config.json").is_file():
+    # a run directory, or the parent of the seed directories of a `--seeds` run
+    dirs = [out] if (out / "config.json").is_file() else sorted(
+        p.parent for p in out.glob("seed*/config.json"))
+    if not dirs:
         raise CliError(f"{out / 'config.json'} not found: nothing to resume in {out}")
-    algo, config, run, _ = read_run_config(out)
-    run = dataclasses.replace(run, steps=known.steps or run.steps,
-                              progress=run.progress and not known.no_progress)
-    task = get_task(run.dataset)
-    dataset = task.make_dataset(run.dataset_size or task.default_size, run.dataset_seed)
-    _, summary = train(algo, config, run, dataset, task, out, resume=True)
-    _print_summary(algo, config, run, summary, out)
+    saved = [read_run_config(d) for d in dirs]
+    algo, config, run, _ = saved[0]
+    if any(a.name != algo.name or c != config for a, c, _, _ in saved[1:]):
+        raise CliError(f"the runs in {out} do not share one configuration")
+    runs = [dataclasses.replace(r, steps=known.steps or r.steps,
+                                progress=r.progress and not known.no_progress)
+            for _, _, r, _ in saved]
+    task = get_task(runs[0].dataset)
+    dataset = task.make_dataset(runs[0].dataset_size or task.default_size, runs[0].dataset_seed)
+    _, summaries = train_seeds(algo, config, runs, dataset, task, dirs, resume=True)
+    for r, summary, d in zip(runs, summaries, dirs, strict=True):
+        _print_summary(algo, config, r, summary, d)
     return 0
 
 

@@ -44,6 +44,9 @@ class RunArgs:
     """Number of gradient updates."""
     seed: int = 0
     """Training seed (network initialisation, minibatches, evaluation episodes)."""
+    seeds: tuple[int, ...] = ()
+    """Train these seeds together in one compiled program (vmap), one run directory per seed
+    (OUT/seedS); replaces --seed. Seed i gives what a single run with --seed i gives."""
     out: str | None = None
     """Run directory; default runs/<dataset>-<algo>-<risk>-seed<seed>-<time>."""
     preset: tuple[str, ...] = ()
@@ -72,12 +75,18 @@ class RunArgs:
                                  f"got {getattr(self, name)}")
         if self.eval_every < 0 or self.eval_episodes < 1:
             raise ValueError("--eval-every must be >= 0 and --eval-episodes positive")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"--seeds repeats a seed: {list(self.seeds)}")
         if self.dataset_size is not None and self.dataset_size < 1:
             raise ValueError(f"--dataset-size must be positive, got {self.dataset_size}")
 
 
-def make_train_chunk(algo: Algorithm, config, num_updates: int):
-    """Compiled (state, data, key) -> (state, mean metrics) running `num_updates` updates."""
+def make_train_chunk(algo: Algorithm, config, num_updates: int, num_seeds: int | None = None):
+    """Compiled (state, data, key) -> (state, mean metrics) running `num_updates` updates.
+
+    With `num_seeds`, state and key carry a leading seed axis and the whole scan is vmapped
+    over it; the dataset is shared.
+    """
 
     def chunk(state, data: Batch, key):
         size = data.rewards.shape[0]
@@ -91,6 +100,8 @@ def make_train_chunk(algo: Algorithm, config, num_updates: int):
         state, metrics = jax.lax.scan(body, state, jax.random.split(key, num_updates))
         return state, jax.tree.map(jnp.mean, metrics)
 
+    if num_seeds is not None:
+        return jax.jit(jax.vmap(chunk, in_axes=(0, None, 0)))
     return jax.jit(chunk)
 
 
@@ -195,133 +206,225 @@ def load_checkpoint(path: Path, template):
     return state, loop
 
 
+class _RunHost:
+    """The host side of one run directory: its loop position, logs, checkpoints, best score."""
+
+    def __init__(self, algo: Algorithm, config, run: RunArgs, dataset: TransitionDataset,
+                 out: Path, resume: bool, fingerprint: str, vmapped_seeds: tuple = ()):
+        self.run, self.out = run, Path(out)
+        self.loop = {"step": 0, "chunk": 0, "best_step": None, "best_score": None}
+        self.resume = resume
+        if not resume:
+            self.out = prepare_run_dir(self.out)
+        elif json.loads((self.out / "config.json").read_text())["dataset"].get(
+                "fingerprint") != fingerprint:
+            raise ValueError(f"{self.out}: the dataset differs from the one the run started with")
+        record = {
+            "algo": algo.name, "run": dataclasses.asdict(run),
+            "config": dataclasses.asdict(config), "dataset": {
+                "source": dataset.source, "size": len(dataset), "obs_dim": dataset.obs_dim,
+                "act_dim": dataset.act_dim, "fingerprint": fingerprint,
+                "metadata": dataset.metadata},
+            "jax": {"version": jax.__version__, "backend": jax.default_backend()},
+        }
+        if vmapped_seeds:
+            record["vmapped_with_seeds"] = list(vmapped_seeds)
+        self.record = record
+        self.progress_log = self.eval_log = self.writer = None
+        self.last_eval = None
+
+    def restore(self, template):
+        state, self.loop = load_checkpoint(self.out / "checkpoints" / "last.msgpack", template)
+        if self.loop["step"] > self.run.steps:
+            raise ValueError(f"{self.out} is already at step {self.loop['step']} > --steps "
+                             f"{self.run.steps}")
+        return state
+
+    def open(self):
+        write_json_atomic(self.out / "config.json", self.record)
+        keep = self.loop["step"] if self.resume else None
+        self.eval_log = _CsvLog(self.out / "eval.csv", ("step",) + EVAL_KEYS, keep)
+        if self.resume and (self.out / "progress.csv").exists():
+            self.progress_log = _CsvLog(self.out / "progress.csv", PROGRESS_COLUMNS, keep)
+        self.writer = _tensorboard(self.out, keep)
+
+    def checkpoint(self, state, name: str = "last.msgpack") -> None:
+        save_checkpoint(self.out / "checkpoints" / name, state, self.loop)
+
+    def log(self, metrics: dict, done: int) -> None:
+        if self.progress_log is None:
+            extra = [k for k in sorted(metrics) if k not in PROGRESS_COLUMNS]
+            self.progress_log = _CsvLog(self.out / "progress.csv", PROGRESS_COLUMNS + tuple(extra))
+        self.progress_log.write(dict(metrics, step=done))
+        if self.writer is not None:
+            for k, v in metrics.items():
+                self.writer.add_scalar(f"train/{k}", v, done)
+        if not all(np.isfinite(v) for v in metrics.values()):
+            bad = [k for k, v in metrics.items() if not np.isfinite(v)]
+            raise FloatingPointError(f"{self.out}: non-finite metrics at step {done}: {bad}; "
+                                     "the last good checkpoint is kept")
+
+    def evaluate(self, state, policy, env, task, done: int) -> None:
+        self.last_eval = evaluate(env, policy, self.run.eval_episodes, self.run.seed + done,
+                                  task.max_steps, task.reference)
+        self.eval_log.write(dict(self.last_eval, step=done))
+        if self.writer is not None:
+            for k in ("mean_return", "worst_0.1_return", "violation_ratio"):
+                self.writer.add_scalar(f"eval/{k}", self.last_eval[k], done)
+        score = self.last_eval["worst_0.1_return"]
+        if self.loop["best_score"] is None or score > self.loop["best_score"]:
+            self.loop.update(best_step=done, best_score=score)
+            self.checkpoint(state, "best.msgpack")
+
+    def close(self) -> None:
+        for handle in (self.progress_log, self.eval_log, self.writer):
+            if handle is not None:
+                handle.close()
+
+    def finish(self, algo, config, state, policy, env, task, first: int, train_time: float):
+        returns = evaluate(env, policy, self.run.final_episodes, self.run.seed + 10**6,
+                           task.max_steps, task.reference, with_returns=True)
+        summary = {"algo": algo.name, "dataset": self.run.dataset,
+                   "risk": getattr(config, "risk", "neutral"), "steps": self.run.steps,
+                   "seed": self.run.seed,
+                   "final": {k: v for k, v in returns.items() if k != "returns"},
+                   "best": {"step": self.loop["best_step"],
+                            "worst_0.1_return": self.loop["best_score"]},
+                   "train_time_s": train_time,
+                   "updates_per_s": (self.run.steps - first) / train_time,
+                   "final_returns": [float(r) for r in returns["returns"]]}
+        if "vmapped_with_seeds" in self.record:
+            summary["vmapped_with_seeds"] = self.record["vmapped_with_seeds"]
+        write_json_atomic(self.out / "summary.json", summary)
+        return summary
+
+
+def _stack(trees):
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
+
+
+def _member(tree, i: int):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
 def train(algo: Algorithm, config, run: RunArgs, dataset: TransitionDataset, task, out: Path,
           resume: bool = False):
     """Train `algo` on `dataset`, evaluate on `task`'s env, write the run directory.
 
     With `resume`, continue the run in `out` from checkpoints/last.msgpack: parameters, step,
     random stream and logs continue exactly as if the run had never stopped.
-    Ctrl-C saves a checkpoint and raises TrainingInterrupted.
+    Ctrl-C saves a checkpoint and raises TrainingInterrupted. Returns (state, summary).
     """
-    run.validate()
+    states, summaries = train_seeds(algo, config, [run], dataset, task, [out], resume)
+    return states[0], summaries[0]
+
+
+def train_seeds(algo: Algorithm, config, runs: list[RunArgs], dataset: TransitionDataset,
+                task, outs: list, resume: bool = False):
+    """Train several seeds of one configuration in one compiled program (vmap over seeds).
+
+    `runs` differ only in their seed; each seed gets its own run directory in `outs`, and
+    seed i gives what a single run with seed i gives (up to float rounding: vmap may
+    reorder reductions). One run is trained without vmap. Returns (states, summaries).
+    """
+    if len(runs) != len(outs) or not runs:
+        raise ValueError("give one output directory per run")
+    for run in runs:
+        run.validate()
+        if dataclasses.replace(run, seed=runs[0].seed, out=runs[0].out) != runs[0]:
+            raise ValueError("runs trained together may differ only in their seed")
+        if run.dataset != task.name:
+            raise ValueError(f"RunArgs.dataset is {run.dataset!r} but the task is {task.name!r}")
+    seeds = [run.seed for run in runs]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds trained together must differ, got {seeds}")
     config.validate()
-    if run.dataset != task.name:
-        raise ValueError(f"RunArgs.dataset is {run.dataset!r} but the task is {task.name!r}")
-    out = Path(out)
+    run = runs[0]
+    multi = len(runs) > 1
     fingerprint = dataset_fingerprint(dataset)
-    risk = getattr(config, "risk", "neutral")
-    init_key, train_key = jax.random.split(jax.random.PRNGKey(run.seed))
-    state = algo.init(config, dataset.obs_dim, dataset.act_dim, init_key)
-    loop = {"step": 0, "chunk": 0, "best_step": None, "best_score": None}
+    hosts = [_RunHost(algo, config, r, dataset, o, resume, fingerprint,
+                      tuple(seeds) if multi else ()) for r, o in zip(runs, outs, strict=True)]
+    key_pairs = [jax.random.split(jax.random.PRNGKey(s)) for s in seeds]
+    states = [algo.init(config, dataset.obs_dim, dataset.act_dim, k[0]) for k in key_pairs]
+    train_keys = [k[1] for k in key_pairs]
     if resume:
-        saved = json.loads((out / "config.json").read_text())
-        if saved["dataset"].get("fingerprint") != fingerprint:
-            raise ValueError(f"{out}: the dataset differs from the one the run started with")
-        state, loop = load_checkpoint(out / "checkpoints" / "last.msgpack", state)
-        if loop["step"] > run.steps:
-            raise ValueError(f"{out} is already at step {loop['step']} > --steps {run.steps}")
-    else:
-        out = prepare_run_dir(out)
-    write_json_atomic(out / "config.json", {
-        "algo": algo.name, "run": dataclasses.asdict(run),
-        "config": dataclasses.asdict(config), "dataset": {
-            "source": dataset.source, "size": len(dataset), "obs_dim": dataset.obs_dim,
-            "act_dim": dataset.act_dim, "fingerprint": fingerprint,
-            "metadata": dataset.metadata},
-        "jax": {"version": jax.__version__, "backend": jax.default_backend()},
-    })
-    eval_seed = run.seed
+        states = [h.restore(s) for h, s in zip(hosts, states, strict=True)]
+        if len({(h.loop["step"], h.loop["chunk"]) for h in hosts}) > 1:
+            raise ValueError("the seeds' checkpoints are at different steps: "
+                             + ", ".join(f"{h.out} at {h.loop['step']}" for h in hosts))
+    state = _stack(states) if multi else states[0]
     data = jax.device_put(dataset.as_batch())
     policy_fn = jax.jit(lambda state, obs: algo.act(config, state, obs))
     env = task.make_env()
 
-    def policy_of(state):
-        return lambda obs: np.asarray(policy_fn(state, jnp.asarray(obs, jnp.float32)))
+    def member(i):
+        return _member(state, i) if multi else state
 
-    def checkpoint(name="last.msgpack"):
-        save_checkpoint(out / "checkpoints" / name, state, loop)
+    def policy_of(s):
+        return lambda obs: np.asarray(policy_fn(s, jnp.asarray(obs, jnp.float32)))
+
+    def checkpoint_all():
+        for i, host in enumerate(hosts):
+            host.checkpoint(member(i))
 
     chunks = {}
+    loop = hosts[0].loop
     done = first = loop["step"]
-    keep = done if resume else None
-    progress_log = eval_log = writer = bar = None
-    last_eval = None
+    bar = None
     start = time.perf_counter()
     since_checkpoint = 0
     try:
         with _StopOnSigint() as stop:
-            eval_log = _CsvLog(out / "eval.csv", ("step",) + EVAL_KEYS, keep)
-            if resume and (out / "progress.csv").exists():
-                progress_log = _CsvLog(out / "progress.csv", PROGRESS_COLUMNS, keep)
-            writer = _tensorboard(out, done if resume else None)
+            for host in hosts:
+                host.open()
             bar = _progress_bar(run, done)
             while done < run.steps:
                 if stop.requested:
-                    checkpoint()
+                    checkpoint_all()
+                    parents = {h.out.parent for h in hosts}
+                    where = (str(hosts[0].out) if not multi else str(parents.pop())
+                             if len(parents) == 1 else " ".join(str(h.out) for h in hosts))
                     raise TrainingInterrupted(
                         f"interrupted at step {done} of {run.steps}; checkpoint saved. Resume "
-                        f"with: mqncqr train --resume --out {out}")
+                        f"with: mqncqr train --resume --out {where}")
                 n = min(run.scan_steps, run.steps - done)
                 if n not in chunks:
-                    chunks[n] = make_train_chunk(algo, config, n)
-                state, metrics = chunks[n](state, data, jax.random.fold_in(train_key,
-                                                                           loop["chunk"]))
-                metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                    chunks[n] = make_train_chunk(algo, config, n, len(runs) if multi else None)
+                chunk_keys = [jax.random.fold_in(k, loop["chunk"]) for k in train_keys]
+                state, metrics = chunks[n](state, data,
+                                           jnp.stack(chunk_keys) if multi else chunk_keys[0])
+                metrics = jax.device_get(metrics)
                 done += n
                 since_checkpoint += n
-                loop.update(step=done, chunk=loop["chunk"] + 1)
-                if progress_log is None:
-                    extra = [k for k in sorted(metrics) if k not in PROGRESS_COLUMNS]
-                    progress_log = _CsvLog(out / "progress.csv", PROGRESS_COLUMNS + tuple(extra))
-                progress_log.write(dict(metrics, step=done))
-                if writer is not None:
-                    for k, v in metrics.items():
-                        writer.add_scalar(f"train/{k}", v, done)
-                if not all(np.isfinite(v) for v in metrics.values()):
-                    bad = [k for k, v in metrics.items() if not np.isfinite(v)]
-                    raise FloatingPointError(f"non-finite metrics at step {done}: {bad}; the "
-                                             "last good checkpoint is kept")
-                evaluated = False
-                if run.eval_every and (done % run.eval_every < n or done == run.steps):
-                    last_eval = evaluate(env, policy_of(state), run.eval_episodes,
-                                         eval_seed + done, task.max_steps, task.reference)
-                    eval_log.write(dict(last_eval, step=done))
-                    evaluated = True
-                    if writer is not None:
-                        for k in ("mean_return", "worst_0.1_return", "violation_ratio"):
-                            writer.add_scalar(f"eval/{k}", last_eval[k], done)
-                    score = last_eval["worst_0.1_return"]
-                    if loop["best_score"] is None or score > loop["best_score"]:
-                        loop.update(best_step=done, best_score=score)
-                        checkpoint("best.msgpack")
-                if evaluated or since_checkpoint >= run.checkpoint_every or done == run.steps:
-                    checkpoint()
+                evaluate_now = bool(run.eval_every) and (done % run.eval_every < n
+                                                         or done == run.steps)
+                for i, host in enumerate(hosts):
+                    host.loop.update(step=done, chunk=host.loop["chunk"] + 1)
+                    host.log({k: float(v[i] if multi else v) for k, v in metrics.items()}, done)
+                    if evaluate_now:
+                        host.evaluate(member(i), policy_of(member(i)), env, task, done)
+                if evaluate_now or since_checkpoint >= run.checkpoint_every or done == run.steps:
+                    checkpoint_all()
                     since_checkpoint = 0
                 if bar is not None:
                     bar.update(n)
                     speed = (done - first) / (time.perf_counter() - start)
-                    post = {"upd/s": f"{speed:.0f}",
-                            "loss": f"{metrics.get('critic_loss', metrics['actor_loss']):.3g}"}
-                    if last_eval is not None:
-                        post["mean"] = f"{last_eval['mean_return']:.2f}"
-                        post["worst0.1"] = f"{last_eval['worst_0.1_return']:.2f}"
+                    loss = metrics.get("critic_loss", metrics["actor_loss"])
+                    post = {"upd/s": f"{speed:.0f}", "loss": f"{float(np.mean(loss)):.3g}"}
+                    evals = [h.last_eval for h in hosts if h.last_eval is not None]
+                    if evals:
+                        post["mean"] = f"{np.mean([e['mean_return'] for e in evals]):.2f}"
+                        post["worst0.1"] = f"{np.mean([e['worst_0.1_return'] for e in evals]):.2f}"
                     bar.set_postfix(post)
     finally:
-        for handle in (progress_log, eval_log, writer, bar):
+        for handle in [*hosts, bar]:
             if handle is not None:
                 handle.close()
     train_time = time.perf_counter() - start
-    returns = evaluate(env, policy_of(state), run.final_episodes, eval_seed + 10**6,
-                       task.max_steps, task.reference, with_returns=True)
-    final = {k: v for k, v in returns.items() if k != "returns"}
-    summary = {"algo": algo.name, "dataset": run.dataset, "risk": risk, "steps": run.steps,
-               "seed": run.seed, "final": final,
-               "best": {"step": loop["best_step"], "worst_0.1_return": loop["best_score"]},
-               "train_time_s": train_time,
-               "updates_per_s": (run.steps - first) / train_time,
-               "final_returns": [float(r) for r in returns["returns"]]}
-    write_json_atomic(out / "summary.json", summary)
-    return state, summary
+    finals = [member(i) for i in range(len(hosts))]
+    summaries = [host.finish(algo, config, s, policy_of(s), env, task, first, train_time)
+                 for host, s in zip(hosts, finals, strict=True)]
+    return finals, summaries
 
 
 def _tensorboard(out: Path, purge_step: int | None = None):
@@ -357,7 +460,8 @@ def read_run_config(run_dir: str | Path):
         saved = json.loads(config_path.read_text())
         algo = get_algorithm(saved["algo"])
         config = algo.config_cls(**saved["config"])
-        run = RunArgs(**{**saved["run"], "preset": tuple(saved["run"].get("preset", ()))})
+        run = RunArgs(**{**saved["run"], "preset": tuple(saved["run"].get("preset", ())),
+                         "seeds": tuple(saved["run"].get("seeds", ()))})
         dims = saved["dataset"]["obs_dim"], saved["dataset"]["act_dim"]
     except (json.JSONDecodeError, KeyError, TypeError) as err:
         raise ValueError(f"{config_path} is malformed: {err}") from None
