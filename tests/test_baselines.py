@@ -214,6 +214,16 @@ def test_cql_update_is_jitted_once_and_logs_no_quantile_diagnostics(cql_setup):
     assert int(state.step) == 3
 
 
+def test_cql_without_its_penalty_is_sac():
+    config = cql.CQLConfig(hidden=16, actor_hidden=16, batch_size=BATCH, cql_penalty=False)
+    state = cql.init(config, OBS_DIM, ACT_DIM, jax.random.PRNGKey(0))
+    new, metrics = jax.jit(lambda s, b, k: cql.update(config, s, b, k))(
+        state, _batch(0), jax.random.PRNGKey(1))
+    assert float(metrics["critic_loss"]) == pytest.approx(2 * float(metrics["td_loss"]))
+    assert float(metrics["cql_gap"]) == 0.0
+    assert float(new.log_alpha_prime) == float(state.log_alpha_prime)  # no Lagrange step
+
+
 # ---------------------------------------------------------------- BC
 
 @settings(max_examples=25, deadline=None)

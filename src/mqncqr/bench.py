@@ -2,7 +2,11 @@
 
 Each case runs `scan_steps` updates per compiled call on random hopper-sized data living on
 the device, exactly as the trainer does; the figure is updates/s over `repeats` calls after
-one warm-up call. GFLOP per update comes from XLA's cost analysis of the compiled call.
+one warm-up call. GFLOP per update comes from XLA's cost analysis of *one* update, lowered
+but not yet optimised: the cost analysis of a compiled `lax.scan` counts its body once, not
+once per iteration, and on the CPU backend it misses matmuls fused into library calls.
+A case with several seeds runs them vmapped in one program; its updates/s counts updates of
+every seed (seed-updates per second).
 """
 
 from __future__ import annotations
@@ -21,17 +25,37 @@ from mqncqr.data.dataset import Batch
 from mqncqr.train import make_train_chunk
 
 HOPPER = dict(obs_dim=11, act_dim=3)
+RELEASED_MQN = dict(anchor="bottom", gap_weight="count", nonneg="relu")
+
+
+@dataclasses.dataclass(frozen=True)
+class Case:
+    algo: str
+    overrides: tuple = ()  # (field, value) pairs on top of the algorithm's defaults
+    seeds: int = 1  # > 1: vmapped over seeds in one program
+
+
 CASES = {
     # the released code's settings: hopper sizes, batch 256, N = N' = 32, hidden 256,
     # 30 penalty actions, twin critics, Lagrange on, released MQN (bottom, count, ReLU)
-    "mqn-cqr-cql": dict(anchor="bottom", gap_weight="count", nonneg="relu", penalty="cql"),
+    "mqn-cqr-cql": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql").items())),
     # the documented faster configuration (SPEC 7's mqn-cqr-cql-fast): the project's default
     # MQN (median, width, softplus), whose penalty reads its single tau_c through a small grid
     # of 8 cells instead of the full sorted set of 32 fractions
-    "mqn-cqr-cql-fast": dict(penalty="cql"),
-    "mqn-cqr-paper": dict(anchor="bottom", gap_weight="count", nonneg="relu", penalty="paper"),
-    "mqn-cqr-paper-default": dict(penalty="paper"),
+    "mqn-cqr-cql-fast": Case("mqn-cqr", (("penalty", "cql"),)),
+    "mqn-cqr-paper": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items())),
+    "mqn-cqr-paper-default": Case("mqn-cqr", (("penalty", "paper"),)),
+    # offline SAC: twin scalar Q 3 x 256, no penalty
+    "sac": Case("cql", (("cql_penalty", False),)),
+    "cql": Case("cql"),
+    # five seeds in one vmapped program (on a GPU, also try mqn-cqr-cql-5seeds)
+    "mqn-cqr-paper-5seeds": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items()),
+                                 seeds=5),
+    "mqn-cqr-cql-5seeds": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql").items()),
+                               seeds=5),
 }
+# what `mqncqr bench` runs without --cases: everything that fits a 24 GiB, 2-core machine
+DEFAULT_CASES = tuple(n for n in CASES if n != "mqn-cqr-cql-5seeds")
 
 
 def matmul_ceiling(size: int = 2048, repeats: int = 5) -> float:
@@ -46,9 +70,11 @@ def matmul_ceiling(size: int = 2048, repeats: int = 5) -> float:
     return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
 
 
-def _compiled_flops(compiled) -> float | None:
+def update_flops(algo, config, state, batch, key) -> float | None:
+    """FLOP of one update from XLA's cost analysis of the lowered (unoptimised) program."""
     try:
-        cost = compiled.cost_analysis()
+        lowered = jax.jit(lambda s, b, k: algo.update(config, s, b, k)).lower(state, batch, key)
+        cost = lowered.cost_analysis()
         if isinstance(cost, list | tuple):
             cost = cost[0]
         return float(cost["flops"])
@@ -56,10 +82,10 @@ def _compiled_flops(compiled) -> float | None:
         return None
 
 
-def bench_case(name: str, overrides: dict, scan_steps: int = 10, repeats: int = 3,
+def bench_case(name: str, case: Case, scan_steps: int = 10, repeats: int = 3,
                data_size: int = 100_000) -> dict:
-    algo = get_algorithm("mqn-cqr")
-    config = dataclasses.replace(algo.default_config(), **overrides)
+    algo = get_algorithm(case.algo)
+    config = dataclasses.replace(algo.default_config(), **dict(case.overrides))
     rng = np.random.default_rng(0)
     s, a = HOPPER["obs_dim"], HOPPER["act_dim"]
     data = jax.device_put(Batch(
@@ -68,26 +94,33 @@ def bench_case(name: str, overrides: dict, scan_steps: int = 10, repeats: int = 
         rng.normal(size=data_size).astype(np.float32),
         rng.normal(size=(data_size, s)).astype(np.float32),
         (rng.random(data_size) < 0.01).astype(np.float32)))
-    state = algo.init(config, s, a, jax.random.PRNGKey(0))
-    chunk = make_train_chunk(algo, config, scan_steps)
-    key = jax.random.PRNGKey(1)
+    seeds = case.seeds if case.seeds > 1 else None
+    keys = jax.random.split(jax.random.PRNGKey(0), case.seeds)
+    state = jax.vmap(lambda k: algo.init(config, s, a, k))(keys) if seeds else algo.init(
+        config, s, a, keys[0])
+    head = jax.tree.map(lambda x: x[: config.batch_size], data)
+    one = jax.tree.map(lambda x: x[0], state) if seeds else state
+    flops = update_flops(algo, config, one, head, jax.random.PRNGKey(0))
+    chunk = make_train_chunk(algo, config, scan_steps, seeds)
+    key = jax.random.split(jax.random.PRNGKey(1), case.seeds) if seeds else jax.random.PRNGKey(1)
     compiled = chunk.lower(state, data, key).compile()
-    flops = _compiled_flops(compiled)
     state, metrics = chunk(state, data, key)  # warm-up
     jax.block_until_ready(metrics)
     start = time.perf_counter()
     for i in range(repeats):
-        state, metrics = chunk(state, data, jax.random.fold_in(key, i))
+        state, metrics = chunk(state, data, jax.random.fold_in(key, i) if not seeds else
+                               jax.vmap(jax.random.fold_in, (0, None))(key, i))
     jax.block_until_ready(metrics)
     seconds = time.perf_counter() - start
-    ups = scan_steps * repeats / seconds
-    gflop = None if flops is None else flops / scan_steps / 1e9
+    ups = scan_steps * repeats * case.seeds / seconds  # seed-updates per second
+    gflop = None if flops is None else flops / 1e9
     memory = compiled.memory_analysis()
     peak_mb = None
     if memory is not None:
         peak_mb = (memory.argument_size_in_bytes + memory.output_size_in_bytes
                    + memory.temp_size_in_bytes) / 2**20
-    return {"name": name, "updates_per_s": ups, "gflop_per_update": gflop,
+    return {"name": name, "algo": algo.name, "seeds": case.seeds, "updates_per_s": ups,
+            "gflop_per_update": gflop,
             "achieved_gflops": None if gflop is None else gflop * ups,
             "peak_memory_mb": peak_mb, "config": dataclasses.asdict(config),
             "scan_steps": scan_steps, "repeats": repeats}

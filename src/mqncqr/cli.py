@@ -178,8 +178,9 @@ def cmd_bench(argv: list[str]) -> int:
     parser = _Parser(prog="mqncqr bench",
                                      description="Throughput of the training step.")
     parser.add_argument("--json", help="also write the results to this JSON file")
-    parser.add_argument("--cases", nargs="*", default=list(bench.CASES),
-                        help=f"cases to run (default: all of {', '.join(bench.CASES)})")
+    parser.add_argument("--cases", nargs="*", default=list(bench.DEFAULT_CASES),
+                        help=f"cases to run, from {', '.join(bench.CASES)} (default: all "
+                        "but mqn-cqr-cql-5seeds, which needs about 40 GB)")
     parser.add_argument("--scan-steps", type=int, default=10, help="updates per compiled call")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per case")
     args = parser.parse_args(argv)

@@ -53,6 +53,8 @@ class CQLConfig:
     """Actor Adam learning rate."""
     batch_size: int = 256
     """Minibatch size B."""
+    cql_penalty: bool = True
+    """Apply the CQL(H) penalty; off, this is offline SAC (the `sac` bench case)."""
     min_z_weight: float = 10.0
     """Weight w of the CQL(H) penalty (the name is shared with MQN-CQR)."""
     lagrange_threshold: float = 10.0
@@ -147,11 +149,16 @@ def update(config: CQLConfig, state: TrainState, batch: Batch, key):
     soft_bonus = alpha * next_logp if config.backup_entropy else 0.0
     target = jax.lax.stop_gradient(
         batch.rewards + config.gamma * (1.0 - batch.dones) * (q_next - soft_bonus))  # [B]
-    ood_action, ood_logq = cql_penalty_actions(
-        keys[1], actor, state.actor_params, batch.obs, batch.next_obs,
-        config.num_penalty_actions)  # [B, 3M, A], [B, 3M]
+    if config.cql_penalty:
+        ood_action, ood_logq = cql_penalty_actions(
+            keys[1], actor, state.actor_params, batch.obs, batch.next_obs,
+            config.num_penalty_actions)  # [B, 3M, A], [B, 3M]
 
     def critic_loss_fn(q_params):
+        if not config.cql_penalty:  # SAC
+            q = ensemble_apply(q_net, q_params, batch.obs, batch.actions)  # [E, B]
+            td = jnp.mean((q - target[None]) ** 2, axis=1)  # [E]
+            return jnp.sum(td), (jnp.mean(td), jnp.zeros(td.shape))
         gaps, q = penalty_gaps(config, q_params, batch.obs, batch.actions, ood_action, ood_logq)
         td = jnp.mean((q - target[None]) ** 2, axis=1)  # [E]
         penalty = conservative_term(gaps, state.log_alpha_prime, config.min_z_weight,
@@ -165,7 +172,7 @@ def update(config: CQLConfig, state: TrainState, batch: Batch, key):
 
     # ---- Lagrange multiplier: from the value of the gap only ----
     log_alpha_prime, lagrange_opt = state.log_alpha_prime, state.lagrange_opt
-    if config.lagrange_threshold > 0:
+    if config.cql_penalty and config.lagrange_threshold > 0:
         lag_grad = jax.grad(lagrange_loss)(log_alpha_prime, gaps, config.min_z_weight,
                                           config.lagrange_threshold)
         lag_update, lagrange_opt = lagrange_tx.update(lag_grad, lagrange_opt)

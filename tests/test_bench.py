@@ -1,0 +1,43 @@
+"""`mqncqr bench`: the FLOP count of one update and the JSON row of a case (no timings
+asserted: speed is measured by the benchmark, not by tests)."""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+
+import jax
+import jax.numpy as jnp
+
+from mqncqr import bench
+
+
+def test_update_flops_counts_one_update_exactly():
+    """A fake update doing one [B, K] x [K, M] matmul: 2 B K M FLOP, whatever the scan does."""
+    b, k, m = 64, 48, 32
+    algo = types.SimpleNamespace(update=lambda config, state, batch, key: (
+        state, {"out": jnp.sum(batch @ state)}))
+    flops = bench.update_flops(algo, None, jnp.ones((k, m)), jnp.ones((b, k)),
+                               jax.random.PRNGKey(0))
+    assert 2 * b * k * m <= flops <= 2 * b * k * m + 2 * b * m  # plus the sum
+
+
+def test_bench_case_row_has_the_spec7_keys_and_counts_seed_updates():
+    case = bench.Case("bc", (("actor_hidden", 16), ("batch_size", 32)), seeds=2)
+    row = bench.bench_case("tiny-bc-2seeds", case, scan_steps=2, repeats=1, data_size=500)
+    assert {"name", "updates_per_s", "gflop_per_update", "achieved_gflops", "peak_memory_mb",
+            "config"} <= set(row)
+    assert row["seeds"] == 2 and row["updates_per_s"] > 0
+    # two dense layers of 16 and the heads on 32 rows: forward + backward is tens of kFLOP
+    assert 1e-6 < row["gflop_per_update"] < 1e-3
+    assert row["config"]["actor_hidden"] == 16
+
+
+def test_every_default_case_builds_a_valid_config():
+    from mqncqr.algos import get_algorithm
+
+    for name in bench.DEFAULT_CASES:
+        case = bench.CASES[name]
+        config = get_algorithm(case.algo).default_config()
+        dataclasses.replace(config, **dict(case.overrides)).validate()
+    assert {"mqn-cqr-cql", "mqn-cqr-cql-fast", "mqn-cqr-paper", "sac"} <= set(bench.CASES)
