@@ -191,7 +191,7 @@ def test_update_single_option_configs(name):
 @pytest.mark.parametrize("field,value", [
     ("critic", "qrdqn"), ("anchor", "top"), ("gap_weight", "area"), ("nonneg", "abs"),
     ("fraction_scheme", "sobol"), ("penalty", "cql2"), ("risk", "cvar:0"), ("hidden", 0),
-    ("gamma", 1.5), ("target_update_rate", 0.0), ("critic_lr", 0.0),
+    ("gamma", 1.5), ("target_update_rate", 0.0), ("critic_lr", 0.0), ("matmul_dtype", "fp8"),
 ])
 def test_config_validation(field, value):
     with pytest.raises(ValueError):
@@ -212,3 +212,25 @@ def test_backup_entropy_controls_the_soft_bonus_in_the_target(backup_entropy):
         assert abs(targets[0] - targets[1]) > 1e-3
     else:
         assert targets[0] == targets[1]
+
+
+def test_bf16_matmuls_keep_one_update_close_to_fp32():
+    """Same state, batch and key: losses within 1% and the parameter step nearly the same."""
+    batch, key = _batch(5), jax.random.PRNGKey(6)
+    state = _initial_state("mqn")
+    results = {}
+    for dtype in ("float32", "bfloat16"):
+        config = _config(matmul_dtype=dtype)
+        results[dtype] = jax.jit(functools.partial(mqn_cqr.update, config))(state, batch, key)
+    (s32, m32), (s16, m16) = results["float32"], results["bfloat16"]
+    for name in ("critic_loss", "qr_loss", "actor_loss", "target_mean"):
+        assert float(m16[name]) == pytest.approx(float(m32[name]), rel=1e-2, abs=1e-3), name
+    assert float(m16["crossing_ratio"]) == 0.0  # monotone by construction in any precision
+    step32 = np.concatenate([(b - a).ravel() for a, b in zip(
+        _leaves(state.critic_params), _leaves(s32.critic_params), strict=True)])
+    step16 = np.concatenate([(b - a).ravel() for a, b in zip(
+        _leaves(state.critic_params), _leaves(s16.critic_params), strict=True)])
+    cosine = step32 @ step16 / np.linalg.norm(step32) / np.linalg.norm(step16)
+    assert cosine > 0.9, cosine
+    for leaf in _leaves(s16.critic_params):
+        assert leaf.dtype == np.float32

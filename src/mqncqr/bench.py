@@ -45,6 +45,10 @@ CASES = {
     "mqn-cqr-cql-fast": Case("mqn-cqr", (("penalty", "cql"),)),
     "mqn-cqr-paper": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items())),
     "mqn-cqr-paper-default": Case("mqn-cqr", (("penalty", "paper"),)),
+    # the same with bf16 matmuls (fp32 accumulation): does reduced precision pay here?
+    "mqn-cqr-cql-fast-bf16": Case("mqn-cqr", (("penalty", "cql"), ("matmul_dtype", "bfloat16"))),
+    "mqn-cqr-paper-bf16": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper",
+                                                     matmul_dtype="bfloat16").items())),
     # offline SAC: twin scalar Q 3 x 256, no penalty
     "sac": Case("cql", (("cql_penalty", False),)),
     "cql": Case("cql"),

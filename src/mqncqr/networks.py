@@ -17,6 +17,23 @@ import jax.numpy as jnp
 from mqncqr.fractions import Fractions
 
 ANCHORS = ("bottom", "median")
+MATMUL_DTYPES = ("float32", "bfloat16")
+
+
+def bf16_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+    """A matmul on bf16 inputs with fp32 accumulation and an fp32 result (`--matmul-dtype`)."""
+    del precision, preferred_element_type
+    return jax.lax.dot_general(lhs.astype(jnp.bfloat16), rhs.astype(jnp.bfloat16),
+                               dimension_numbers, preferred_element_type=jnp.float32)
+
+
+def _dense(features: int, matmul_dtype: str = "float32") -> nn.Dense:
+    """nn.Dense with fp32 parameters; its matmul in `matmul_dtype` (fp32 out either way)."""
+    if matmul_dtype == "bfloat16":
+        return nn.Dense(features, dot_general=bf16_dot_general)
+    if matmul_dtype != "float32":
+        raise ValueError(f"matmul_dtype={matmul_dtype!r}: choose one of {MATMUL_DTYPES}")
+    return nn.Dense(features)
 GAP_WEIGHTS = ("count", "width")
 NONNEGS = ("relu", "softplus")
 
@@ -26,15 +43,17 @@ class QuantileTrunk(nn.Module):
 
     hidden: int = 256
     embed_dim: int = 64
+    matmul_dtype: str = "float32"  # of the three hidden layers, where the cost is
 
     @nn.compact
     def __call__(self, obs, act, tau):  # obs [..., S], act [..., A], tau [..., N]
+        dense = lambda: _dense(self.hidden, self.matmul_dtype)  # noqa: E731
         x = jnp.concatenate([obs, act], axis=-1)  # [..., S+A]
-        psi = nn.relu(nn.LayerNorm()(nn.Dense(self.hidden)(x)))  # [..., H]
+        psi = nn.relu(nn.LayerNorm()(dense()(x)))  # [..., H]
         i = jnp.arange(1, self.embed_dim + 1, dtype=tau.dtype)  # [E]
         cos = jnp.cos(math.pi * i * tau[..., None])  # [..., N, E]
-        phi = nn.sigmoid(nn.LayerNorm()(nn.Dense(self.hidden)(cos)))  # [..., N, H]
-        h = nn.relu(nn.LayerNorm()(nn.Dense(self.hidden)(psi[..., None, :] * phi)))  # [..., N, H]
+        phi = nn.sigmoid(nn.LayerNorm()(dense()(cos)))  # [..., N, H]
+        h = nn.relu(nn.LayerNorm()(dense()(psi[..., None, :] * phi)))  # [..., N, H]
         return nn.Dense(1)(h)[..., 0]  # [..., N]
 
 
@@ -43,10 +62,11 @@ class IQNCritic(nn.Module):
 
     hidden: int = 256
     embed_dim: int = 64
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs, act, tau):  # -> [..., N]
-        return QuantileTrunk(self.hidden, self.embed_dim)(obs, act, tau)
+        return QuantileTrunk(self.hidden, self.embed_dim, self.matmul_dtype)(obs, act, tau)
 
 
 def mqn_offsets(gaps, tau, anchor: str, gap_weight: str, gap_scale: float):
@@ -90,10 +110,11 @@ class MQNCritic(nn.Module):
     gap_weight: str = "width"
     gap_scale: float = 32.0
     nonneg: str = "softplus"
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs, act, tau):  # obs [..., S], act [..., A], tau [..., N] sorted
-        raw = QuantileTrunk(self.hidden, self.embed_dim)(obs, act, tau)  # [..., N]
+        raw = QuantileTrunk(self.hidden, self.embed_dim, self.matmul_dtype)(obs, act, tau)
         if self.nonneg == "relu":
             gaps = nn.relu(raw)
         elif self.nonneg == "softplus":
@@ -136,15 +157,16 @@ class Critic:
     gap_scale: float = 32.0
     nonneg: str = "softplus"
     grid_size: int = 8
+    matmul_dtype: str = "float32"
 
     @property
     def module(self) -> nn.Module:
         if self.kind == "iqn":
-            return IQNCritic(self.hidden, self.embed_dim)
+            return IQNCritic(self.hidden, self.embed_dim, self.matmul_dtype)
         if self.kind == "mqn":
             return MQNCritic(
                 self.hidden, self.embed_dim, self.anchor, self.gap_weight, self.gap_scale,
-                self.nonneg,
+                self.nonneg, self.matmul_dtype,
             )
         raise ValueError(f"unknown critic kind {self.kind!r}; choose 'mqn' or 'iqn'")
 

@@ -35,6 +35,7 @@ from mqncqr.losses import (
 from mqncqr.networks import (
     ANCHORS,
     GAP_WEIGHTS,
+    MATMUL_DTYPES,
     NONNEGS,
     Critic,
     TanhGaussianActor,
@@ -117,11 +118,15 @@ class MQNCQRConfig:
     reaching a terminal goal worth more than reaching it (measured on PointMass)."""
     diagnostics_batch: int = 32
     """Samples of each minibatch used for the SPEC 5 diagnostics (0 turns them off)."""
+    matmul_dtype: str = "float32"
+    """Critic hidden-layer matmuls: 'float32', or 'bfloat16' inputs with fp32 accumulation
+    and fp32 results (parameters, losses and optimiser stay fp32)."""
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad field."""
         choices = dict(critic=("mqn", "iqn"), anchor=ANCHORS, gap_weight=GAP_WEIGHTS,
-                       nonneg=NONNEGS, fraction_scheme=SCHEMES, penalty=PENALTIES)
+                       nonneg=NONNEGS, fraction_scheme=SCHEMES, penalty=PENALTIES,
+                       matmul_dtype=MATMUL_DTYPES)
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}: choose one of {allowed}")
@@ -142,7 +147,7 @@ class MQNCQRConfig:
     @property
     def critic_net(self) -> Critic:
         return Critic(self.critic, self.hidden, self.embed_dim, self.anchor, self.gap_weight,
-                      self.gap_scale, self.nonneg, self.grid_size)
+                      self.gap_scale, self.nonneg, self.grid_size, self.matmul_dtype)
 
 
 @struct.dataclass
