@@ -176,3 +176,27 @@ def test_conservative_term(seed, weight, threshold, log_ap):
         assert float(value) == pytest.approx(ref, rel=1e-5, abs=1e-4)
         np.testing.assert_allclose(np.asarray(g_gaps), alpha_prime * weight, rtol=1e-5)
     assert float(g_log_ap) == 0.0
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=SEEDS, weight=st.sampled_from([1.0, 10.0]), threshold=st.sampled_from([2.0, 10.0]),
+       log_ap=st.floats(-2.0, 2.0))
+def test_lagrange_gradient_from_the_gap_value_equals_backprop_through_the_critic(
+        seed, weight, threshold, log_ap):
+    """The released code differentiates -alpha' (w gap(theta) - thr) with the critic in the
+    graph; the alpha' gradient only needs the gap's value (SPEC 2.4, issue 6)."""
+    rng = np.random.default_rng(seed)
+    theta = jnp.asarray(rng.normal(size=(2, 5)), jnp.float32)  # stand-in critic parameters
+    x = jnp.asarray(rng.normal(size=(5, 7)), jnp.float32)
+
+    def gaps_of(t):  # any differentiable function of the critic: two "gaps"
+        return jnp.sum(jnp.tanh(t @ x), axis=-1)  # [2]
+
+    def released(log_alpha_prime, t):
+        alpha_prime = lagrange_alpha(log_alpha_prime)
+        return -alpha_prime * jnp.mean(weight * gaps_of(t) - threshold)
+
+    log_ap = jnp.asarray(log_ap, jnp.float32)
+    full = jax.grad(released)(log_ap, theta)
+    ours = jax.grad(lagrange_loss)(log_ap, gaps_of(theta), weight, threshold)
+    assert float(ours) == pytest.approx(float(full), rel=1e-5, abs=1e-6)

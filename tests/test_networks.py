@@ -396,3 +396,26 @@ def test_actor_log_std_is_clipped():
     assert np.all((ls >= -20.0) & (ls <= 2.0))
     assert ls.min() == -20.0 or ls.max() == 2.0  # the clip is active at this scale
     assert np.all(np.isfinite(np.asarray(mean)))
+
+
+@jax.jit
+def _shared_tau_readings(params, obs, act, tau_c):
+    critic = _critic()
+    once = Fractions(jnp.full((1, 1, 1), tau_c), jnp.ones((1, 1, 1)), full=False)
+    every = Fractions(jnp.full(act.shape[:2] + (1,), tau_c), jnp.ones(act.shape[:2] + (1,)),
+                      full=False)
+    return (critic.quantiles(params, obs[:, None, :], act, once),
+            critic.quantiles(params, obs[:, None, :], act, every))
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=SEEDS, tau_c=st.floats(0.01, 0.99))
+def test_a_shared_penalty_fraction_embedded_once_equals_one_per_input(mqn_params, seed, tau_c):
+    """The penalty's single tau_c is embedded once and broadcast inside the trunk instead of
+    being copied to every (state, action) pair first: same values."""
+    rng = np.random.default_rng(seed)
+    obs = rng.standard_normal((4, OBS)).astype(np.float32)
+    act = rng.uniform(-1, 1, (4, 6, ACT)).astype(np.float32)
+    once, every = (np.asarray(v) for v in _shared_tau_readings(mqn_params, obs, act, tau_c))
+    assert once.shape == every.shape == (2, 4, 6, 1)
+    np.testing.assert_allclose(once, every, rtol=1e-5, atol=1e-5)
