@@ -25,6 +25,9 @@ commands:
   compare    every algorithm on every seed, then one results table and figure
   plot       figures of one or several runs (learning curves, returns, quantiles)
   presets    list the named hyperparameter presets
+  datasets   list the built-in datasets and the dataset files found locally
+  collect    make a D4RL-style dataset for a Gymnasium v5 env with the built-in SAC
+  relabel    add the stochastic (risky) rewards of SPEC 4.2 to a dataset file
   bench      throughput of the training step (updates/s, GFLOP/s)
 Run `mqncqr COMMAND --help` for the options of a command."""
 
@@ -59,14 +62,17 @@ def cmd_train(argv: list[str]) -> int:
     pre.add_argument("--algo", default=RunArgs.algo)
     pre.add_argument("--dataset", default=RunArgs.dataset)
     pre.add_argument("--preset", nargs="*", default=[])
+    pre.add_argument("--env", default=None)
+    pre.add_argument("--stochastic", default=None)
     known, _ = pre.parse_known_args(argv)
     algo = get_algorithm(known.algo)
-    task = get_task(known.dataset)
+    task = get_task(known.dataset, known.env, known.stochastic)
     config = apply_presets(task.configure(algo.default_config()), known.preset)
     if "--risk" not in argv and not known.preset and hasattr(config, "risk"):
         config = dataclasses.replace(config, risk="cvar:0.1")  # the front door is risk-averse
     run_defaults = RunArgs(**dict(task.run_overrides, algo=algo.name, dataset=task.name,
-                                  preset=tuple(known.preset)))
+                                  preset=tuple(known.preset), env=known.env,
+                                  stochastic=known.stochastic))
 
     fields = [
         ("run", Annotated[RunArgs, tyro.conf.OmitArgPrefixes],
@@ -85,18 +91,25 @@ def cmd_train(argv: list[str]) -> int:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     if not run.seeds:
         out = Path(run.out) if run.out else Path("runs") / (
-            f"{run.dataset}-{algo.name}-{risk}-seed{run.seed}-{stamp}")
+            f"{_label(run.dataset)}-{algo.name}-{risk}-seed{run.seed}-{stamp}")
         _, summary = train(algo, config, run, dataset, task, out)
         _print_summary(algo, config, run, summary, out)
         return 0
     root = Path(run.out) if run.out else Path("runs") / (
-        f"{run.dataset}-{algo.name}-{risk}-seeds{'-'.join(map(str, run.seeds))}-{stamp}")
+        f"{_label(run.dataset)}-{algo.name}-{risk}-seeds{'-'.join(map(str, run.seeds))}-{stamp}")
     runs = [dataclasses.replace(run, seed=s, seeds=(), out=str(root / f"seed{s}"))
             for s in run.seeds]
     _, summaries = train_seeds(algo, config, runs, dataset, task, [r.out for r in runs])
     for r, summary in zip(runs, summaries, strict=True):
         _print_summary(algo, config, r, summary, Path(r.out))
     return 0
+
+
+def _label(dataset: str) -> str:
+    """A file-name-safe name of a dataset: the file's stem, or the Minari id with / as -."""
+    if dataset.startswith("minari:"):
+        return dataset.split(":", 1)[1].replace("/", "-")
+    return Path(dataset).stem if "/" in dataset or "." in dataset else dataset
 
 
 def _figures(out: Path) -> list[Path]:
@@ -153,7 +166,7 @@ def _resume(argv: list[str]) -> int:
     runs = [dataclasses.replace(r, steps=known.steps or r.steps,
                                 progress=r.progress and not known.no_progress)
             for _, _, r, _ in saved]
-    task = get_task(runs[0].dataset)
+    task = get_task(runs[0].dataset, runs[0].env, runs[0].stochastic)
     dataset = task.make_dataset(runs[0].dataset_size or task.default_size, runs[0].dataset_seed)
     _, summaries = train_seeds(algo, config, runs, dataset, task, dirs, resume=True)
     for r, summary, d in zip(runs, summaries, dirs, strict=True):
@@ -270,8 +283,107 @@ def cmd_compare(argv: list[str]) -> int:
     return 0
 
 
+def cmd_collect(argv: list[str]) -> int:
+    from mqncqr.collect.pipeline import LEVELS, collect
+    from mqncqr.collect.sac import SACConfig
+
+    d = SACConfig()
+    parser = _Parser(prog="mqncqr collect", description="A D4RL-style dataset for a Gymnasium "
+                     "v5 env (SPEC 4.3): one SAC run (resumable: rerun the same command), then "
+                     "rollouts of the level's policy. Levels: " + ", ".join(LEVELS) + ".")
+    parser.add_argument("--env", required=True, help="Hopper-v5, HalfCheetah-v5, Walker2d-v5")
+    parser.add_argument("--level", required=True, choices=LEVELS)
+    parser.add_argument("--size", type=int, default=1_000_000, help="transitions (default 1M; "
+                        "medium-replay is the SAC buffer up to the medium policy instead)")
+    parser.add_argument("--out", required=True, help="output HDF5 file (never overwritten)")
+    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--sac-steps", type=int, default=d.train_steps,
+                        help="environment steps of SAC training")
+    parser.add_argument("--start-steps", type=int, default=d.start_steps)
+    parser.add_argument("--eval-every", type=int, default=d.eval_every)
+    parser.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
+    parser.add_argument("--hidden", type=int, default=d.hidden)
+    parser.add_argument("--work", help="SAC run directory, shared by the levels of one env and "
+                        "seed (default: next to --out)")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    config = SACConfig(env_id=args.env, seed=args.seed, train_steps=args.sac_steps,
+                       start_steps=min(args.start_steps, args.sac_steps - 1),
+                       eval_every=args.eval_every, checkpoint_every=args.checkpoint_every,
+                       hidden=args.hidden)
+    config.validate()
+    try:
+        meta = collect(args.env, args.level, args.size, args.out, config, args.work,
+                       progress=not args.no_progress)
+    except KeyboardInterrupt as err:
+        raise TrainingInterrupted(str(err) or "interrupted; rerun the same command to "
+                                  "resume") from None
+    print(f"wrote {args.out}: {meta['rows']} transitions of {args.env} {args.level}, "
+          f"mean episode return {meta['mean_return']}")
+    return 0
+
+
+def cmd_relabel(argv: list[str]) -> int:
+    from mqncqr.data.formats import check_arrays, read_hdf5_arrays, save_hdf5
+    from mqncqr.data.relabel import relabel
+    from mqncqr.envs.stochastic import ENV_IDS, TASKS, VARIANTS
+
+    parser = _Parser(prog="mqncqr relabel", description="Write a copy of a D4RL-format file "
+                     "with the stochastic rewards of SPEC 4.2 (the input is never modified).")
+    parser.add_argument("path", help="input D4RL-format or project HDF5 file")
+    parser.add_argument("--task", required=True, choices=TASKS)
+    parser.add_argument("--variant", default="official", choices=VARIANTS)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the penalty draws")
+    parser.add_argument("--out", required=True, help="output HDF5 file (must not exist)")
+    args = parser.parse_args(argv)
+    src, out = Path(args.path), Path(args.out)
+    if out.exists() or (src.exists() and out.resolve() == src.resolve()):
+        raise CliError(f"{out} exists; relabel never overwrites a file (choose another --out)")
+    arrays, metadata = read_hdf5_arrays(src)
+    check_arrays(arrays, str(src))
+    result = relabel(arrays, args.task, args.variant, args.seed, source=str(src))
+    meta = dict(metadata, env_id=ENV_IDS[args.task], stochastic=result.metadata,
+                relabelled_from=str(src))
+    save_hdf5(out, result.data, meta)
+    m = result.metadata
+    print(f"wrote {out}: {m['rows']} rows, {m['risky_rows']} risky, {m['penalized_rows']} "
+          f"penalized ({args.task}, {args.variant}, seed {args.seed})")
+    return 0
+
+
+def cmd_datasets(argv: list[str]) -> int:
+    from mqncqr.data.formats import d4rl_root, local_datasets, minari_root, project_root
+    from mqncqr.tasks import BUILTIN, get_task
+
+    if argv:
+        raise CliError("`mqncqr datasets` takes no arguments")
+    print("built-in (generated on the fly, deterministic given --dataset-seed):")
+    for name in BUILTIN:
+        task = get_task(name.replace("-L", "-3"))
+        steps = "L + 1" if name.endswith("-L") else task.max_steps
+        print(f"  {name:28s} {task.default_size:>10,d} transitions  env: {name} "
+              f"(max {steps} steps)")
+    found = local_datasets()
+    roots = {"d4rl": f"D4RL files in {d4rl_root()} ($D4RL_DATASET_DIR)",
+             "minari": f"Minari datasets in {minari_root()} ($MINARI_DATASETS_PATH)",
+             "mqncqr": f"project files in {project_root()} ($MQNCQR_DATA_DIR)"}
+    for label, title in roots.items():
+        print(f"{title}:")
+        if not found[label]:
+            print("  (none)")
+        for item in found[label]:
+            if item["problem"]:
+                print(f"  {item['path']}  unreadable: {item['problem']}")
+                continue
+            rows = "?" if item["rows"] is None else f"{item['rows']:,d}"
+            extra = f", stochastic {item['stochastic']}" if item.get("stochastic") else ""
+            print(f"  {item['path']}  {rows} rows  env: {item['env_id'] or '?'}{extra}")
+    return 0
+
+
 COMMANDS = {"train": cmd_train, "evaluate": cmd_evaluate, "presets": cmd_presets,
-            "bench": cmd_bench, "plot": cmd_plot, "compare": cmd_compare}
+            "datasets": cmd_datasets, "bench": cmd_bench, "plot": cmd_plot,
+            "compare": cmd_compare, "collect": cmd_collect, "relabel": cmd_relabel}
 
 
 def main(argv: list[str] | None = None) -> int:

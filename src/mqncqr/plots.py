@@ -175,7 +175,7 @@ def _load_policy_and_task(run: RunRecord):
     from mqncqr.train import load_run
 
     algo, config, run_args, state, _ = load_run(run.path)
-    task = get_task(run_args.dataset)
+    task = get_task(run_args.dataset, run_args.env, run_args.stochastic)
     act = jax.jit(lambda obs: algo.act(config, state, obs))
     policy = lambda obs: np.asarray(act(jnp.asarray(obs, jnp.float32)))  # noqa: E731
     return algo, config, run_args, state, task, policy

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import re
 from collections.abc import Callable
+from pathlib import Path
 
 from mqncqr.data.dataset import TransitionDataset, from_transitions
 from mqncqr.envs import pointmass, two_paths
@@ -88,8 +89,76 @@ POINTMASS_CONFIG = (("hidden", 64), ("actor_hidden", 64), ("n_quantiles", 16),
 BUILTIN = ("pointmass", "two-paths", "two-paths-L")
 
 
-def get_task(name: str) -> Task:
-    """Built-in task by name: `pointmass`, `two-paths`, `two-paths-L` (L >= 1 extra steps)."""
+# D4RL reference returns (random, expert), SPEC 5
+D4RL_REFERENCE = {"Hopper-v5": (-20.272305, 3234.3), "HalfCheetah-v5": (-280.178953, 12135.0),
+                  "Walker2d-v5": (1.629008, 4592.3)}
+RISKY_TASKS = {"Hopper-v5": "hopper", "HalfCheetah-v5": "halfcheetah", "Walker2d-v5": "walker2d"}
+STOCHASTIC = ("official", "paper", "none")
+
+
+def _file_task(spec: str, env_id: str | None, stochastic: str | None) -> Task:
+    """A dataset file (`PATH` or `minari:ID`) and the environment its policies are evaluated on.
+
+    The env and its risky wrapper come from the flags, else from the file's metadata
+    (project files and relabelled files record both), else from a D4RL-style file name.
+    """
+    from mqncqr.data.formats import load_dataset_file
+
+    dataset = load_dataset_file(spec)
+    meta = dataset.metadata
+    env_id = env_id or meta.get("env_id")
+    if env_id is None:
+        raise ValueError(f"{spec}: cannot tell which environment the data comes from; "
+                         "give --env ENV_ID (e.g. Hopper-v5)")
+    relabel = meta.get("stochastic") or {}
+    variant = stochastic or relabel.get("variant") or "none"
+    if variant not in STOCHASTIC:
+        raise ValueError(f"--stochastic {variant!r}: choose one of {STOCHASTIC}")
+    if env_id not in RISKY_TASKS:
+        raise ValueError(f"--env {env_id!r}: evaluation environments are "
+                         f"{sorted(RISKY_TASKS)}")
+    risky_task = relabel.get("task") or RISKY_TASKS[env_id]
+    if variant != "none" and risky_task == "halfcheetah" and "expert" in Path(spec).name \
+            and "medium" not in Path(spec).name:
+        risky_task = "halfcheetah-expert"  # its own velocity threshold (SPEC 4.2)
+    if dataset.obs_dim != _OBS_DIMS[env_id] or dataset.act_dim != _ACT_DIMS[env_id]:
+        raise ValueError(f"{spec}: observations of width {dataset.obs_dim} and actions of "
+                         f"width {dataset.act_dim} do not match {env_id} "
+                         f"({_OBS_DIMS[env_id]}, {_ACT_DIMS[env_id]})")
+
+    def make_dataset(size, seed):
+        del size, seed  # a file is what it is
+        return dataset
+
+    def make_env():
+        from mqncqr.envs.stochastic import VectorRiskyEnv, risky_params
+
+        if variant == "none":  # the plain env; risky states are still counted, never charged
+            params = dataclasses.replace(risky_params(risky_task, "official"), prob=0.0)
+            return VectorRiskyEnv(risky_task, params=params)
+        return VectorRiskyEnv(risky_task, variant)
+
+    return Task(spec, make_dataset, make_env, 1000, len(dataset),
+                reference=D4RL_REFERENCE.get(env_id))
+
+
+_OBS_DIMS = {"Hopper-v5": 11, "HalfCheetah-v5": 17, "Walker2d-v5": 17}
+_ACT_DIMS = {"Hopper-v5": 3, "HalfCheetah-v5": 6, "Walker2d-v5": 6}
+
+
+def is_builtin(name: str) -> bool:
+    return name in ("pointmass", "two-paths") or re.fullmatch(r"two-paths-(\d+)", name) is not None
+
+
+def get_task(name: str, env: str | None = None, stochastic: str | None = None) -> Task:
+    """Built-in task by name (`pointmass`, `two-paths`, `two-paths-L`), or a dataset file
+    (`PATH`, `minari:ID`) evaluated on `env` with the risky wrapper `stochastic`."""
+    if not is_builtin(name) and (name.startswith("minari:") or Path(name).suffix in (
+            ".hdf5", ".h5") or Path(name).exists()):
+        return _file_task(name, env, stochastic)
+    if env is not None or stochastic is not None:
+        raise ValueError(f"--env and --stochastic apply to dataset files, not to the built-in "
+                         f"dataset {name!r}")
     if name == "pointmass":
         return _pointmass()
     if name == "two-paths":

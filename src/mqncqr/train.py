@@ -39,7 +39,14 @@ class RunArgs:
     algo: str = "mqn-cqr"
     """Algorithm: mqn-cqr, iqn-cqr (alias codac), cql, oraac or bc."""
     dataset: str = "pointmass"
-    """Built-in dataset name (pointmass, two-paths, two-paths-L)."""
+    """Built-in dataset (pointmass, two-paths, two-paths-L), a D4RL-format or project HDF5
+    file, or minari:DATASET_ID (see `mqncqr datasets`)."""
+    env: str | None = None
+    """Evaluation env of a dataset file (Hopper-v5, HalfCheetah-v5, Walker2d-v5); default: the
+    file's metadata or a D4RL-style file name."""
+    stochastic: str | None = None
+    """Risky wrapper of that env: official, paper or none; default: the file's metadata, else
+    none."""
     steps: int = 20_000
     """Number of gradient updates."""
     seed: int = 0
@@ -492,7 +499,7 @@ def evaluate_run(run_dir: str | Path, episodes: int = 100, seed: int | None = No
     if episodes < 1:
         raise ValueError(f"--episodes must be positive, got {episodes}")
     algo, config, run, state, loop = load_run(run_dir, checkpoint)
-    task = get_task(run.dataset)
+    task = get_task(run.dataset, run.env, run.stochastic)
     policy_fn = jax.jit(lambda obs: algo.act(config, state, obs))
     result = evaluate(task.make_env(),
                       lambda obs: np.asarray(policy_fn(jnp.asarray(obs, jnp.float32))),

@@ -13,6 +13,7 @@ from flax import struct
 
 from mqncqr.data.dataset import Batch
 from mqncqr.networks import TanhGaussianActor, tanh_gaussian_log_prob_of_action
+from mqncqr.validation import check_fields
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,11 +30,7 @@ class BCConfig:
     """Dataset actions are clipped to [-1 + eps, 1 - eps], where atanh is finite."""
 
     def validate(self) -> None:
-        for name in ("actor_hidden", "batch_size"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}={getattr(self, name)} must be at least 1")
-        if not self.actor_lr > 0:
-            raise ValueError(f"actor_lr={self.actor_lr} must be positive")
+        check_fields(self, counts=("actor_hidden", "batch_size"), positive=("actor_lr",))
         if not 0 < self.action_eps < 0.5:
             raise ValueError(f"action_eps={self.action_eps} must lie in (0, 0.5)")
 

@@ -31,6 +31,7 @@ from mqncqr.networks import (
     ensemble_init,
     tanh_gaussian_sample,
 )
+from mqncqr.validation import check_fields
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,16 +79,10 @@ class CQLConfig:
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad field."""
-        for name in ("hidden", "q_layers", "actor_hidden", "batch_size", "num_penalty_actions"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}={getattr(self, name)} must be at least 1")
-        for name in ("critic_lr", "actor_lr", "lagrange_lr", "alpha_lr", "alpha"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}={getattr(self, name)} must be positive")
-        if not 0 <= self.gamma <= 1:
-            raise ValueError(f"gamma={self.gamma} must lie in [0, 1]")
-        if not 0 < self.target_update_rate <= 1:
-            raise ValueError(f"target_update_rate={self.target_update_rate} must lie in (0, 1]")
+        check_fields(self, counts=("hidden", "q_layers", "actor_hidden", "batch_size",
+                                   "num_penalty_actions"),
+                     positive=("critic_lr", "actor_lr", "lagrange_lr", "alpha_lr", "alpha"),
+                     unit=("gamma",), rates=("target_update_rate",))
 
     @property
     def q_net(self) -> ScalarQ:

@@ -42,6 +42,7 @@ from mqncqr.networks import (
     tanh_gaussian_sample,
 )
 from mqncqr.risk import RiskMeasure, estimate_risk
+from mqncqr.validation import check_fields
 
 PENALTIES = ("cql", "paper", "none")
 
@@ -130,18 +131,12 @@ class MQNCQRConfig:
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}: choose one of {allowed}")
-        for name in ("hidden", "embed_dim", "actor_hidden", "n_quantiles", "n_target_quantiles",
-                     "n_risk_quantiles", "batch_size", "num_penalty_actions", "grid_size"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}={getattr(self, name)} must be at least 1")
-        for name in ("critic_lr", "actor_lr", "lagrange_lr", "alpha_lr", "gap_scale", "kappa",
-                     "alpha"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}={getattr(self, name)} must be positive")
-        if not 0 <= self.gamma <= 1:
-            raise ValueError(f"gamma={self.gamma} must lie in [0, 1]")
-        if not 0 < self.target_update_rate <= 1:
-            raise ValueError(f"target_update_rate={self.target_update_rate} must lie in (0, 1]")
+        check_fields(self, counts=("hidden", "embed_dim", "actor_hidden", "n_quantiles",
+                                   "n_target_quantiles", "n_risk_quantiles", "batch_size",
+                                   "num_penalty_actions", "grid_size"),
+                     positive=("critic_lr", "actor_lr", "lagrange_lr", "alpha_lr", "gap_scale",
+                               "kappa", "alpha"),
+                     unit=("gamma",), rates=("target_update_rate",))
         RiskMeasure.parse(self.risk)
 
     @property

@@ -22,6 +22,7 @@ from mqncqr.fractions import Fractions, sample_fractions
 from mqncqr.losses import quantile_huber_loss, vae_loss
 from mqncqr.networks import VAE, Critic, PerturbationActor, vae_sample
 from mqncqr.risk import RiskMeasure, estimate_risk
+from mqncqr.validation import check_fields
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,19 +72,12 @@ class ORAACConfig:
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad field."""
-        for name in ("hidden", "embed_dim", "n_quantiles", "n_target_quantiles",
-                     "risk_fractions", "batch_size", "policy_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}={getattr(self, name)} must be at least 1")
-        for name in ("critic_lr", "actor_lr", "vae_lr", "kappa", "latent_clip"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}={getattr(self, name)} must be positive")
+        check_fields(self, counts=("hidden", "embed_dim", "n_quantiles", "n_target_quantiles",
+                                   "risk_fractions", "batch_size", "policy_every"),
+                     positive=("critic_lr", "actor_lr", "vae_lr", "kappa", "latent_clip"),
+                     unit=("gamma",), rates=("target_update_rate",))
         if not 0 <= self.perturbation <= 2:
             raise ValueError(f"perturbation={self.perturbation} must lie in [0, 2]")
-        if not 0 <= self.gamma <= 1:
-            raise ValueError(f"gamma={self.gamma} must lie in [0, 1]")
-        if not 0 < self.target_update_rate <= 1:
-            raise ValueError(f"target_update_rate={self.target_update_rate} must lie in (0, 1]")
         if self.kl_weight < 0:
             raise ValueError(f"kl_weight={self.kl_weight} must be >= 0")
         if not self.vae_hidden or not self.perturb_hidden:

@@ -86,11 +86,7 @@ def check_arrays(arrays: dict, source: str) -> int:
                                f"has {n}")
         if not np.issubdtype(value.dtype, np.number) and value.dtype != bool:
             raise DatasetError(f"{source}: '{key}' is not numeric (dtype {value.dtype})")
-        bad = ~np.isfinite(value.reshape(n, -1).astype(np.float64)).all(axis=1)
-        if bad.any():
-            rows = np.flatnonzero(bad)
-            raise DatasetError(f"{source}: '{key}' has NaN or inf in {len(rows)} rows "
-                               f"(first: {rows[:5].tolist()})")
+        check_finite(value, key, source)
     for key in ("terminals", "timeouts"):
         if key in arrays and not np.isin(arrays[key], (0, 1)).all():
             raise DatasetError(f"{source}: '{key}' must hold 0/1 flags")
@@ -99,13 +95,28 @@ def check_arrays(arrays: dict, source: str) -> int:
         raise DatasetError(f"{source}: 'next_observations' has width "
                            f"{arrays['next_observations'].shape[1]}, 'observations' "
                            f"{arrays['observations'].shape[1]}")
-    outside = (np.abs(arrays["actions"]) > 1.0 + 1e-6).any(axis=1)
+    check_action_box(arrays["actions"], source)
+    return n
+
+
+def check_finite(value: np.ndarray, key: str, source: str) -> None:
+    """DatasetError naming the rows of `value` [T, ...] that hold NaN or inf."""
+    bad = ~np.isfinite(value.reshape(len(value), -1).astype(np.float64)).all(axis=1)
+    if bad.any():
+        rows = np.flatnonzero(bad)
+        raise DatasetError(f"{source}: '{key}' has NaN or inf in {len(rows)} rows "
+                           f"(first: {rows[:5].tolist()})")
+
+
+def check_action_box(actions: np.ndarray, source: str) -> None:
+    """DatasetError naming the rows of `actions` [T, A] outside [-1, 1]."""
+    actions = np.asarray(actions, np.float64)
+    outside = (np.abs(actions) > 1.0 + 1e-6).any(axis=1)
     if outside.any():
         rows = np.flatnonzero(outside)
         raise DatasetError(f"{source}: 'actions' lie outside the action box [-1, 1] in "
                            f"{len(rows)} rows (first: {rows[:5].tolist()}; largest "
-                           f"|a| {np.abs(arrays['actions']).max():.3g})")
-    return n
+                           f"|a| {np.abs(actions).max():.3g})")
 
 
 def transitions(arrays: dict) -> dict:
@@ -249,3 +260,58 @@ def load_dataset_file(spec: str) -> TransitionDataset:
     if spec.startswith("minari:"):
         return load_minari(spec.split(":", 1)[1])
     return load_hdf5(spec)
+
+
+def d4rl_root() -> Path:
+    return Path(os.environ.get("D4RL_DATASET_DIR", Path.home() / ".d4rl" / "datasets"))
+
+
+def project_root() -> Path:
+    return Path(os.environ.get("MQNCQR_DATA_DIR", Path.home() / ".mqncqr" / "datasets"))
+
+
+def describe_hdf5(path: Path) -> dict:
+    """Rows and env id of an HDF5 dataset without reading its arrays."""
+    h5py = _h5py()
+    try:
+        with h5py.File(path, "r") as f:
+            rows = int(f["rewards"].shape[0]) if "rewards" in f else None
+            meta = {}
+            if METADATA_ATTR in f.attrs:
+                raw = f.attrs[METADATA_ATTR]
+                meta = json.loads(raw.decode() if isinstance(raw, bytes) else raw)
+    except (OSError, KeyError, ValueError, TypeError) as err:
+        return {"path": str(path), "rows": None, "env_id": None, "problem": str(err)}
+    return {"path": str(path), "rows": rows, "env_id": meta.get("env_id") or infer_env_id(path),
+            "stochastic": (meta.get("stochastic") or {}).get("variant"),
+            "problem": None if rows is not None else "no 'rewards' key"}
+
+
+def local_datasets() -> dict[str, list[dict]]:
+    """Dataset files found in the D4RL, Minari and project directories."""
+    found = {}
+    for label, root in (("d4rl", d4rl_root()), ("mqncqr", project_root())):
+        files = sorted(root.rglob("*.hdf5")) if root.is_dir() else []
+        found[label] = [describe_hdf5(p) for p in files]
+    found["minari"] = []
+    try:
+        import minari
+    except ImportError:
+        return found
+    try:
+        local = minari.list_local_datasets()
+    except Exception as err:  # a damaged local directory: say so, list the rest
+        found["minari"] = [{"path": str(minari_root()), "rows": None, "env_id": None,
+                            "problem": str(err)}]
+        return found
+    for dataset_id, meta in sorted(local.items()):
+        env_spec = meta.get("env_spec")
+        env_id = None
+        if isinstance(env_spec, str):
+            try:
+                env_id = json.loads(env_spec).get("id")
+            except json.JSONDecodeError:
+                env_id = None
+        found["minari"].append({"path": f"minari:{dataset_id}", "rows": meta.get("total_steps"),
+                                "env_id": env_id, "problem": None})
+    return found

@@ -1,0 +1,106 @@
+"""`mqncqr collect` (SPEC 4.3) at tiny scale: SAC, levels, the loader, exact resume."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from mqncqr.cli import main
+from mqncqr.collect.pipeline import choose_medium, collect
+from mqncqr.collect.sac import SACConfig, train_sac
+from mqncqr.data.formats import load_hdf5, read_hdf5_arrays
+
+TINY = SACConfig(env_id="Hopper-v5", train_steps=1200, start_steps=400, eval_every=400,
+                 checkpoint_every=400, hidden=32, batch_size=64, eval_episodes=1)
+
+
+class StopAfter:
+    """Asks the SAC loop to stop after `episodes` episodes (as a first Ctrl-C would)."""
+
+    def __init__(self, episodes: int):
+        self.left = episodes
+
+    @property
+    def requested(self) -> bool:
+        self.left -= 1
+        return self.left < 0
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    root = tmp_path_factory.mktemp("collect")
+    record = train_sac(TINY, root / "work", progress=False)
+    return root, record
+
+
+def test_sac_run_evaluates_and_saves_a_policy_per_evaluation(uninterrupted):
+    root, record = uninterrupted
+    steps = [step for step, _ in record["evals"]]
+    assert steps[-1] == 1200 and len(steps) == 3
+    assert all(np.isfinite(score) for _, score in record["evals"])
+    for step in steps:
+        assert (root / "work" / "policies" / f"step{step}.msgpack").is_file()
+    assert record["updates"] == (1200 - 400) // 50 * 50
+
+
+@pytest.mark.parametrize("level,size", [("medium", 500), ("medium-replay", 0),
+                                        ("medium-expert", 600), ("random", 300)])
+def test_each_level_passes_the_loader_with_timeouts_at_episode_cuts(uninterrupted, level, size):
+    root, record = uninterrupted
+    out = root / f"{level}.hdf5"
+    meta = collect("Hopper-v5", level, size or 1, out, TINY, root / "work", progress=False)
+    data = load_hdf5(out)
+    arrays, saved = read_hdf5_arrays(out)
+    assert saved["level"] == level and saved["env_id"] == "Hopper-v5"
+    n = len(arrays["rewards"])
+    if level == "medium-replay":  # the buffer up to the medium policy's step
+        assert n == meta["medium_step"] == choose_medium(record["evals"])[0]
+    else:
+        assert n == size
+    assert len(data) == n  # next_observations are stored: no row is dropped
+    terminals, timeouts = arrays["terminals"].astype(bool), arrays["timeouts"].astype(bool)
+    ends = terminals | timeouts
+    assert ends[-1] and not (terminals & timeouts).any()
+    # within an episode, each next observation is the following row's observation
+    inside = np.flatnonzero(~ends[:-1])
+    np.testing.assert_array_equal(arrays["next_observations"][inside],
+                                  arrays["observations"][inside + 1])
+    assert (np.abs(arrays["actions"]) <= 1).all()
+
+
+def test_interrupted_and_resumed_sac_equals_the_uninterrupted_run(uninterrupted, tmp_path):
+    root, record = uninterrupted
+    work = tmp_path / "work"
+    with pytest.raises(KeyboardInterrupt, match="resume"):
+        train_sac(TINY, work, progress=False, stop=StopAfter(30))
+    assert not json.loads((work / "sac.json").read_text())["finished"]
+    resumed = train_sac(TINY, work, progress=False)
+    assert resumed["evals"] == record["evals"]
+    for name in ("buffer.npz",):
+        with np.load(work / name) as a, np.load(root / "work" / name) as b:
+            for key in a.files:
+                np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    a = collect("Hopper-v5", "expert", 400, tmp_path / "e1.hdf5", TINY, work, progress=False)
+    b = collect("Hopper-v5", "expert", 400, tmp_path / "e2.hdf5", TINY, root / "work",
+                progress=False)
+    assert a["episode_returns"] == b["episode_returns"]
+    x, _ = read_hdf5_arrays(tmp_path / "e1.hdf5")
+    y, _ = read_hdf5_arrays(tmp_path / "e2.hdf5")
+    for key in x:
+        np.testing.assert_array_equal(x[key], y[key], err_msg=key)
+
+
+def test_collect_cli_errors(tmp_path, capsys):
+    existing = tmp_path / "x.hdf5"
+    existing.write_bytes(b"keep me")
+    assert main(["collect", "--env", "Hopper-v5", "--level", "medium", "--out",
+                 str(existing), "--sac-steps", "100"]) == 2
+    assert "exists" in capsys.readouterr().err and existing.read_bytes() == b"keep me"
+    assert main(["collect", "--env", "Hopper-v5", "--level", "great", "--out",
+                 str(tmp_path / "y.hdf5")]) == 2
+    assert "invalid choice" in capsys.readouterr().err
+    assert main(["collect", "--env", "Hopper-v5", "--level", "medium", "--out",
+                 str(tmp_path / "y.hdf5"), "--sac-steps", "0"]) == 2
+    assert "train_steps" in capsys.readouterr().err

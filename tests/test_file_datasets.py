@@ -1,0 +1,133 @@
+"""Training on dataset files (SPEC 4, 7): relabel, train --dataset PATH, evaluate, datasets."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from mqncqr.cli import main
+from mqncqr.data.formats import read_hdf5_arrays
+
+
+def _random_hopper_file(path, steps=600, seed=0):
+    """A D4RL-format file of a uniformly random policy on Hopper-v5 (no metadata)."""
+    import gymnasium as gym
+
+    env = gym.make("Hopper-v5")
+    rng = np.random.default_rng(seed)
+    keys = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+    rows = {k: [] for k in keys}
+    obs, _ = env.reset(seed=seed)
+    for t in range(steps):
+        action = rng.uniform(-1, 1, 3).astype(np.float32)
+        next_obs, reward, term, trunc, _ = env.step(action)
+        trunc = trunc or t == steps - 1
+        for k, v in zip(keys, (obs, action, reward, next_obs, term, trunc and not term),
+                        strict=True):
+            rows[k].append(v)
+        obs = env.reset()[0] if term or trunc else next_obs
+    with h5py.File(path, "w") as f:
+        for k, v in rows.items():
+            f.create_dataset(k, data=np.asarray(v, np.float32))
+    return path
+
+
+def _digest(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def relabelled(tmp_path_factory):
+    root = tmp_path_factory.mktemp("files")
+    src = _random_hopper_file(root / "hopper_random-v5.hdf5")
+    before = _digest(src)
+    out = root / "hopper_random_risky.hdf5"
+    assert main(["relabel", str(src), "--task", "hopper", "--seed", "3", "--out", str(out)]) == 0
+    assert _digest(src) == before
+    return root, src, out
+
+
+def test_relabel_writes_a_copy_that_differs_only_in_rewards_and_metadata(relabelled):
+    _, src, out = relabelled
+    a, meta_a = read_hdf5_arrays(src)
+    b, meta_b = read_hdf5_arrays(out)
+    assert set(a) == set(b)
+    for key in a:
+        if key != "rewards":
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    changed = a["rewards"] != b["rewards"]
+    np.testing.assert_allclose(b["rewards"][changed] - a["rewards"][changed], -50.0, rtol=1e-5)
+    assert meta_a == {} and meta_b["env_id"] == "Hopper-v5"
+    assert meta_b["stochastic"]["variant"] == "official" and meta_b["stochastic"]["seed"] == 3
+
+
+def test_relabel_never_overwrites(relabelled, capsys):
+    _, src, out = relabelled
+    before = {p: _digest(p) for p in (src, out)}
+    assert main(["relabel", str(src), "--task", "hopper", "--out", str(out)]) == 2
+    assert main(["relabel", str(src), "--task", "hopper", "--out", str(src)]) == 2
+    assert "never overwrites" in capsys.readouterr().err
+    assert {p: _digest(p) for p in (src, out)} == before
+
+
+def test_train_on_a_relabelled_file_evaluates_on_the_risky_env(relabelled, capsys):
+    root, _, out = relabelled
+    run = root / "run"
+    argv = ["train", "--algo", "bc", "--dataset", str(out), "--steps", "50", "--scan-steps",
+            "25", "--eval-every", "0", "--final-episodes", "3", "--no-progress", "--out",
+            str(run), "--actor-hidden", "16", "--batch-size", "32"]
+    assert main(argv) == 0
+    summary = json.loads((run / "summary.json").read_text())
+    final = summary["final"]
+    assert final["episodes"] == 3 and 0.0 <= final["violation_ratio"] <= 1.0
+    assert final["mean_abs_angle"] is not None and final["mean_velocity"] is None
+    assert final["normalized_mean"] == pytest.approx(
+        100 * (final["mean_return"] + 20.272305) / (3234.3 + 20.272305))
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["run"]["dataset"] == str(out)
+    assert saved["dataset"]["metadata"]["stochastic"]["task"] == "hopper"
+    capsys.readouterr()
+    assert main(["evaluate", str(run), "--episodes", "2"]) == 0
+    assert json.loads(capsys.readouterr().out)["episodes"] == 2
+
+
+@pytest.mark.parametrize("extra,needle", [
+    (["--env", "Pong-v5"], "evaluation environments"),
+    (["--stochastic", "scary"], "--stochastic"),
+])
+def test_train_on_a_file_rejects_bad_env_flags(relabelled, extra, needle, capsys):
+    _, _, out = relabelled
+    assert main(["train", "--dataset", str(out), *extra, "--steps", "1"]) == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_a_file_without_an_env_needs_env(tmp_path, capsys):
+    path = _random_hopper_file(tmp_path / "mystery.hdf5", steps=50)
+    assert main(["train", "--dataset", str(path), "--steps", "1"]) == 2
+    assert "--env" in capsys.readouterr().err
+
+
+def test_env_flags_do_not_apply_to_builtin_datasets(capsys):
+    assert main(["train", "--stochastic", "official", "--steps", "1"]) == 2
+    assert "dataset files" in capsys.readouterr().err
+
+
+def test_datasets_lists_local_files(relabelled, monkeypatch, capsys, tmp_path):
+    root, _, out = relabelled
+    monkeypatch.setenv("MQNCQR_DATA_DIR", str(root))
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "none"))
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "none2"))
+    broken = root / "broken.hdf5"
+    broken.write_bytes(b"not hdf5")
+    try:
+        assert main(["datasets"]) == 0
+    finally:
+        broken.unlink()
+    text = capsys.readouterr().out
+    assert "pointmass" in text and "two-paths" in text
+    assert f"{out}  600 rows  env: Hopper-v5, stochastic official" in text
+    assert "broken.hdf5  unreadable" in text
