@@ -33,12 +33,16 @@ class Case:
     algo: str
     overrides: tuple = ()  # (field, value) pairs on top of the algorithm's defaults
     seeds: int = 1  # > 1: vmapped over seeds in one program
+    scan_steps: int = 2  # updates per timed call (more for cheap updates)
 
 
 CASES = {
     # the released code's settings: hopper sizes, batch 256, N = N' = 32, hidden 256,
     # 30 penalty actions, twin critics, Lagrange on, released MQN (bottom, count, ReLU)
     "mqn-cqr-cql": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql").items())),
+    # the same math with the penalty's 30 actions in 3 chunks recomputed in the backward pass
+    "mqn-cqr-cql-lowmem": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql",
+                                                     penalty_chunks=3).items())),
     # the documented faster configuration (SPEC 7's mqn-cqr-cql-fast): the project's default
     # MQN (median, width, softplus), whose penalty reads its single tau_c through a small grid
     # of 8 cells instead of the full sorted set of 32 fractions
@@ -49,12 +53,12 @@ CASES = {
     "mqn-cqr-cql-fast-bf16": Case("mqn-cqr", (("penalty", "cql"), ("matmul_dtype", "bfloat16"))),
     "mqn-cqr-paper-bf16": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper",
                                                      matmul_dtype="bfloat16").items())),
-    # offline SAC: twin scalar Q 3 x 256, no penalty
-    "sac": Case("cql", (("cql_penalty", False),)),
-    "cql": Case("cql"),
+    # SAC as `mqncqr collect` trains it: twin Q networks 2 x 256, no penalty
+    "sac": Case("cql", (("cql_penalty", False), ("q_layers", 2)), scan_steps=100),
+    "cql": Case("cql", scan_steps=20),
     # five seeds in one vmapped program (on a GPU, also try mqn-cqr-cql-5seeds)
     "mqn-cqr-paper-5seeds": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items()),
-                                 seeds=5),
+                                 seeds=5, scan_steps=2),
     "mqn-cqr-cql-5seeds": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql").items()),
                                seeds=5),
 }
@@ -74,6 +78,18 @@ def matmul_ceiling(size: int = 2048, repeats: int = 5) -> float:
     return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
 
 
+def random_data(size: int) -> Batch:
+    """Hopper-sized random transitions on the device (the speed does not depend on them)."""
+    rng = np.random.default_rng(0)
+    s, a = HOPPER["obs_dim"], HOPPER["act_dim"]
+    return jax.device_put(Batch(
+        rng.normal(size=(size, s)).astype(np.float32),
+        rng.uniform(-1, 1, (size, a)).astype(np.float32),
+        rng.normal(size=size).astype(np.float32),
+        rng.normal(size=(size, s)).astype(np.float32),
+        (rng.random(size) < 0.01).astype(np.float32)))
+
+
 def update_flops(algo, config, state, batch, key) -> float | None:
     """FLOP of one update from XLA's cost analysis of the lowered (unoptimised) program."""
     try:
@@ -86,18 +102,15 @@ def update_flops(algo, config, state, batch, key) -> float | None:
         return None
 
 
-def bench_case(name: str, case: Case, scan_steps: int = 10, repeats: int = 3,
+def bench_case(name: str, case: Case, scan_steps: int | None = None, repeats: int = 3,
                data_size: int = 100_000) -> dict:
+    """updates/s after compilation, FLOP per update, peak memory; `scan_steps` overrides the
+    case's own number of updates per timed call."""
+    scan_steps = scan_steps or case.scan_steps
     algo = get_algorithm(case.algo)
     config = dataclasses.replace(algo.default_config(), **dict(case.overrides))
-    rng = np.random.default_rng(0)
     s, a = HOPPER["obs_dim"], HOPPER["act_dim"]
-    data = jax.device_put(Batch(
-        rng.normal(size=(data_size, s)).astype(np.float32),
-        rng.uniform(-1, 1, (data_size, a)).astype(np.float32),
-        rng.normal(size=data_size).astype(np.float32),
-        rng.normal(size=(data_size, s)).astype(np.float32),
-        (rng.random(data_size) < 0.01).astype(np.float32)))
+    data = random_data(data_size)
     seeds = case.seeds if case.seeds > 1 else None
     keys = jax.random.split(jax.random.PRNGKey(0), case.seeds)
     state = jax.vmap(lambda k: algo.init(config, s, a, k))(keys) if seeds else algo.init(

@@ -194,28 +194,32 @@ def cmd_bench(argv: list[str]) -> int:
     parser.add_argument("--cases", nargs="*", default=list(bench.DEFAULT_CASES),
                         help=f"cases to run, from {', '.join(bench.CASES)} (default: all "
                         "but mqn-cqr-cql-5seeds, which needs about 40 GB)")
-    parser.add_argument("--scan-steps", type=int, default=10, help="updates per compiled call")
+    parser.add_argument("--scan-steps", type=int, default=None,
+                        help="updates per compiled call (default: each case's own)")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per case")
     args = parser.parse_args(argv)
     unknown = [c for c in args.cases if c not in bench.CASES]
     if unknown:
         raise CliError(f"unknown bench case(s) {unknown}; choose from {list(bench.CASES)}")
-    if args.scan_steps < 1 or args.repeats < 1:
+    if (args.scan_steps is not None and args.scan_steps < 1) or args.repeats < 1:
         raise CliError("--scan-steps and --repeats must be positive")
     ceiling = bench.matmul_ceiling()
     print(f"fp32 matmul ceiling: {ceiling:.1f} GFLOP/s")
     results = []
     for name in args.cases:
         row = bench.bench_case(name, bench.CASES[name], args.scan_steps, args.repeats)
-        results.append(row)
         gf = row["gflop_per_update"]
+        row["fraction_of_ceiling"] = None if gf is None else row["achieved_gflops"] / ceiling
+        results.append(row)
         share = "" if gf is None else (f", {gf:.2f} GFLOP/update, {row['achieved_gflops']:.1f}"
-                                       f" GFLOP/s = {row['achieved_gflops'] / ceiling:.0%} of "
+                                       f" GFLOP/s = {row['fraction_of_ceiling']:.0%} of "
                                        "ceiling")
-        print(f"{name:22s} {row['updates_per_s']:8.2f} updates/s{share}")
-    if args.json:
-        write_json_atomic(args.json, {"machine": dict(bench.machine(), ceiling_gflops=ceiling),
-                                      "results": results})
+        memory = "" if row["peak_memory_mb"] is None else f", peak {row['peak_memory_mb']:.0f} MB"
+        print(f"{name:22s} {row['updates_per_s']:8.2f} updates/s{share}{memory}", flush=True)
+        if args.json:  # written after every case: a long benchmark loses nothing
+            write_json_atomic(args.json, {"machine": dict(bench.machine(),
+                                                          ceiling_gflops=ceiling),
+                                          "results": results})
     return 0
 
 

@@ -119,6 +119,9 @@ class MQNCQRConfig:
     reaching a terminal goal worth more than reaching it (measured on PointMass)."""
     diagnostics_batch: int = 32
     """Samples of each minibatch used for the SPEC 5 diagnostics (0 turns them off)."""
+    penalty_chunks: int = 1
+    """Evaluate the penalty's sampled actions in this many chunks, recomputed in the backward
+    pass (must divide 3 x num_penalty_actions for `cql`): same math, far less memory."""
     matmul_dtype: str = "float32"
     """Critic hidden-layer matmuls: 'float32', or 'bfloat16' inputs with fp32 accumulation
     and fp32 results (parameters, losses and optimiser stay fp32)."""
@@ -133,7 +136,7 @@ class MQNCQRConfig:
                 raise ValueError(f"{name}={getattr(self, name)!r}: choose one of {allowed}")
         check_fields(self, counts=("hidden", "embed_dim", "actor_hidden", "n_quantiles",
                                    "n_target_quantiles", "n_risk_quantiles", "batch_size",
-                                   "num_penalty_actions", "grid_size"),
+                                   "num_penalty_actions", "grid_size", "penalty_chunks"),
                      positive=("critic_lr", "actor_lr", "lagrange_lr", "alpha_lr", "gap_scale",
                                "kappa", "alpha"),
                      unit=("gamma",), rates=("target_update_rate",))
@@ -208,6 +211,27 @@ def penalty_fraction(config: MQNCQRConfig, key, pred: Fractions, lead: tuple) ->
     return Fractions(tau, jnp.ones_like(tau), full=False), 0
 
 
+def penalty_values(config: MQNCQRConfig, critic: Critic, params, obs, ood_action,
+                   fractions: Fractions, index):
+    """Z_k(s, a_m, tau_c) of every sampled action. obs [B, S], ood_action [B, M, A] -> [E, B, M].
+
+    The penalty is where the update's activations are largest ([E, B, M, N, H] under
+    `count`). `penalty_chunks` > 1 evaluates the M actions in that many chunks, each
+    recomputed in the backward pass instead of stored: the same values and gradients with a
+    fraction of the memory, for one more forward pass of the penalty.
+    """
+    def read(action):  # [B, m, A] -> [E, B, m]
+        return critic.quantiles(params, obs[:, None, :], action, fractions)[..., index]
+
+    chunks = config.penalty_chunks
+    m = ood_action.shape[1]
+    if chunks <= 1 or m % chunks:
+        return read(ood_action)
+    split = jnp.moveaxis(ood_action.reshape(obs.shape[0], chunks, m // chunks, -1), 1, 0)
+    values = jax.lax.map(jax.checkpoint(read), split)  # [chunks, E, B, m / chunks]
+    return jnp.moveaxis(values, 0, 2).reshape(values.shape[1], obs.shape[0], m)
+
+
 def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
     """One MQN-CQR update: critic, Lagrange, actor, temperature, targets. Pure; jit it."""
     critic = config.critic_net
@@ -250,8 +274,8 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
         gaps = jnp.zeros(z.shape[0])
         penalty = jnp.asarray(0.0)
         if config.penalty != "none":
-            z_ood = critic.quantiles(critic_params, batch.obs[:, None, :], ood_action,
-                                     ood_fractions)[..., ood_index]  # [E, B, M']
+            z_ood = penalty_values(config, critic, critic_params, batch.obs, ood_action,
+                                   ood_fractions, ood_index)  # [E, B, M']
             if config.penalty == "cql":
                 gaps = jax.vmap(cql_gap, in_axes=(0, None, 0))(z_ood, ood_logq, z)  # [E]
                 penalty = conservative_term(gaps, state.log_alpha_prime, config.min_z_weight,
