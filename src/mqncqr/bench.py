@@ -117,7 +117,11 @@ def bench_case(name: str, case: Case, scan_steps: int | None = None, repeats: in
         config, s, a, keys[0])
     head = jax.tree.map(lambda x: x[: config.batch_size], data)
     one = jax.tree.map(lambda x: x[0], state) if seeds else state
-    flops = update_flops(algo, config, one, head, jax.random.PRNGKey(0))
+    # a lax.map / scan body is counted once by the cost analysis, so chunked penalties are
+    # counted on the equivalent unchunked program (their recomputation is not counted)
+    flops_config = (dataclasses.replace(config, penalty_chunks=1)
+                    if getattr(config, "penalty_chunks", 1) > 1 else config)
+    flops = update_flops(algo, flops_config, one, head, jax.random.PRNGKey(0))
     chunk = make_train_chunk(algo, config, scan_steps, seeds)
     key = jax.random.split(jax.random.PRNGKey(1), case.seeds) if seeds else jax.random.PRNGKey(1)
     compiled = chunk.lower(state, data, key).compile()

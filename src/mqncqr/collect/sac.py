@@ -87,13 +87,19 @@ def episode_seed(seed: int, episode: int) -> int:
 
 
 class ReplayBuffer:
-    """Preallocated on the device; rows are written by a jitted in-place update."""
+    """Preallocated on the device; rows are written by a jitted in-place update.
 
-    def __init__(self, capacity: int, obs_dim: int, act_dim: int):
-        self.capacity, self.size = capacity, 0
+    Every write is padded to `block` rows so that one compiled write serves episodes of any
+    length (the padding lies beyond `size` and is overwritten by the next episode); the
+    arrays hold `block` spare rows at the end for it.
+    """
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, block: int = 1000):
+        self.capacity, self.size, self.block = capacity, 0, block
+        rows = capacity + block
         z = lambda *shape: jnp.zeros(shape, jnp.float32)  # noqa: E731
-        self.data = Batch(z(capacity, obs_dim), z(capacity, act_dim), z(capacity),
-                          z(capacity, obs_dim), z(capacity))
+        self.data = Batch(z(rows, obs_dim), z(rows, act_dim), z(rows), z(rows, obs_dim),
+                          z(rows))
         self.timeouts = np.zeros(capacity, np.float32)
         self._write = jax.jit(lambda data, rows, at: jax.tree.map(
             lambda d, r: jax.lax.dynamic_update_slice_in_dim(d, r, at, 0), data, rows),
@@ -101,7 +107,14 @@ class ReplayBuffer:
 
     def add(self, rows: Batch, timeouts: np.ndarray) -> None:
         n = len(timeouts)
-        self.data = self._write(self.data, jax.tree.map(jnp.asarray, rows), self.size)
+        if self.size + n > self.capacity:
+            raise ValueError(f"replay buffer full: {self.size} + {n} > {self.capacity}")
+        for start in range(0, n, self.block):
+            part = jax.tree.map(lambda x, s=start: np.asarray(x[s:s + self.block]), rows)
+            m = len(part.rewards)
+            padded = jax.tree.map(lambda x, m=m: np.concatenate(
+                [x, np.zeros((self.block - m,) + x.shape[1:], x.dtype)]), part)
+            self.data = self._write(self.data, padded, self.size + start)
         self.timeouts[self.size:self.size + n] = timeouts
         self.size += n
 
