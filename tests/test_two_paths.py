@@ -140,12 +140,12 @@ def test_cvar_policy_takes_the_safe_path(cvar_run):
 
 # The baselines of SPEC 3 on the same data and evaluation. O-RAAC's networks are shrunk here
 # (VAE 64-64, perturbation 64-64 instead of 750-750 and 400-300) only to keep the suite fast;
-# everything else is its SPEC 3 configuration. IQN-CQR (the MQN-CQR update with another
+# its batch is SPEC 3's 128. IQN-CQR (the MQN-CQR update with another
 # critic) and BC only have to train end to end, so they get 600 updates instead of 3000.
 BASELINES = {
     "cql-neutral": ("cql", "neutral", None, {}),
     "oraac-cvar": ("oraac", "cvar:0.1", None, dict(vae_hidden=(64, 64),
-                                                   perturb_hidden=(64, 64))),
+                                                   perturb_hidden=(64, 64), batch_size=128)),
     "iqn-cqr-cvar": ("iqn-cqr", "cvar:0.1", 600, {}),
     "bc": ("bc", "neutral", 600, {}),
 }
