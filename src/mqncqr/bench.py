@@ -54,7 +54,7 @@ CASES = {
     "mqn-cqr-paper-bf16": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper",
                                                      matmul_dtype="bfloat16").items())),
     # SAC as `mqncqr collect` trains it: twin Q networks 2 x 256, no penalty
-    "sac": Case("cql", (("cql_penalty", False), ("q_layers", 2)), scan_steps=100),
+    "sac": Case("cql", (("cql_penalty", False), ("q_layers", 2)), scan_steps=200),
     "cql": Case("cql", scan_steps=20),
     # five seeds in one vmapped program (on a GPU, also try mqn-cqr-cql-5seeds)
     "mqn-cqr-paper-5seeds": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items()),
