@@ -40,8 +40,6 @@ SLOW_CONFIGS = {
     "lagrange_off": dict(lagrange_threshold=-1.0),
     "fixed_alpha": dict(learn_alpha=False),
     "target_policy": dict(target_policy=True),
-    "released_prefix_chunks": dict(RELEASED, penalty_prefix=True, penalty_chunks=2,
-                                   num_penalty_actions=2),
 }
 
 
@@ -266,33 +264,3 @@ def test_chunked_recomputed_penalty_equals_the_direct_one(overrides):
     np.testing.assert_allclose(z3, z1, rtol=1e-5, atol=1e-6)
     for a, b in zip(g1, g3, strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
-
-
-def test_penalty_prefix_read_equals_the_full_set_read_at_every_index():
-    """Released MQN: Z at index k depends on the first k + 1 fractions only, so reading it
-    from a padded prefix gives the full-set value and the same gradients."""
-    state = _initial_state("mqn")
-    config = _config(**RELEASED)
-    critic = config.critic_net
-    rng = np.random.default_rng(12)
-    obs = jnp.asarray(rng.standard_normal((BATCH, OBS_DIM)), jnp.float32)
-    ood = jnp.asarray(rng.uniform(-1, 1, (BATCH, 4, ACT_DIM)), jnp.float32)
-    pred = mqn_cqr.sample_fractions("iqn", jax.random.PRNGKey(0), BATCH, config.n_quantiles)
-    fractions = mqn_cqr.Fractions(pred.tau[:, None, :], pred.widths[:, None, :], True)
-
-    def full(params, index):
-        z = critic.quantiles(params, obs[:, None, :], ood, fractions)[..., index]
-        return jnp.sum(jnp.cos(z)), z
-
-    def prefix(params, index):
-        z = mqn_cqr.prefix_read(critic, params, obs[:, None, :], ood, fractions, index)
-        return jnp.sum(jnp.cos(z)), z
-
-    grad_full = jax.jit(jax.value_and_grad(full, has_aux=True))
-    grad_prefix = jax.jit(jax.value_and_grad(prefix, has_aux=True))
-    for index in range(config.n_quantiles):  # N = 8: buckets of 2, 4, 6, 8 fractions
-        (_, z1), g1 = grad_full(state.critic_params, index)
-        (_, z2), g2 = grad_prefix(state.critic_params, index)
-        np.testing.assert_allclose(np.asarray(z2), np.asarray(z1), rtol=1e-5, atol=1e-6)
-        for a, b in zip(_leaves(g1), _leaves(g2), strict=True):
-            np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)

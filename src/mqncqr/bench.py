@@ -43,9 +43,6 @@ CASES = {
     # the same math with the penalty's 30 actions in 3 chunks recomputed in the backward pass
     "mqn-cqr-cql-lowmem": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql",
                                                      penalty_chunks=3).items())),
-    # the same math reading the penalty's random index from a padded prefix of the set
-    "mqn-cqr-cql-prefix": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql",
-                                                     penalty_prefix=True).items())),
     # the documented faster configuration (SPEC 7's mqn-cqr-cql-fast): the project's default
     # MQN (median, width, softplus), whose penalty reads its single tau_c through a small grid
     # of 8 cells instead of the full sorted set of 32 fractions

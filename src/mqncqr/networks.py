@@ -69,17 +69,14 @@ class IQNCritic(nn.Module):
         return QuantileTrunk(self.hidden, self.embed_dim, self.matmul_dtype)(obs, act, tau)
 
 
-def mqn_offsets(gaps, tau, anchor: str, gap_weight: str, gap_scale: float,
-                count_size: int | None = None):
+def mqn_offsets(gaps, tau, anchor: str, gap_weight: str, gap_scale: float):
     """Turn non-negative gaps into offsets from the base (the triangular matrix of eq. 13).
 
     gaps, tau: [..., N] with tau sorted. Returns offsets [..., N], non-decreasing along N.
     `bottom`: offset_k = sum_{j<=k} c_j g_j. `median`: sums from 0.5 outwards, positive above
     and negative below. A cumulative sum is the triangular matrix product at O(N) cost.
-    `count_size`: under `count`, the size of the full set that `tau` is a prefix of (the
-    weight is 1/(10 N) of that set; `bottom` quantiles depend only on their prefix).
     """
-    n = count_size or tau.shape[-1]
+    n = tau.shape[-1]
     if gap_weight not in GAP_WEIGHTS:
         raise ValueError(f"unknown gap_weight {gap_weight!r}; choose one of {GAP_WEIGHTS}")
     if anchor == "bottom":
@@ -114,7 +111,6 @@ class MQNCritic(nn.Module):
     gap_scale: float = 32.0
     nonneg: str = "softplus"
     matmul_dtype: str = "float32"
-    count_size: int | None = None  # see mqn_offsets
 
     @nn.compact
     def __call__(self, obs, act, tau):  # obs [..., S], act [..., A], tau [..., N] sorted
@@ -127,8 +123,7 @@ class MQNCritic(nn.Module):
             raise ValueError(f"unknown nonneg {self.nonneg!r}; choose one of {NONNEGS}")
         x = jnp.concatenate([obs, act], axis=-1)
         base = nn.Dense(1)(nn.relu(nn.LayerNorm()(nn.Dense(self.hidden)(x))))  # [..., 1]
-        return base + mqn_offsets(gaps, tau, self.anchor, self.gap_weight, self.gap_scale,
-                                  self.count_size)
+        return base + mqn_offsets(gaps, tau, self.anchor, self.gap_weight, self.gap_scale)
 
 
 def _grid_union(tau, anchor_tau: float, grid_size: int):
@@ -163,7 +158,6 @@ class Critic:
     nonneg: str = "softplus"
     grid_size: int = 8
     matmul_dtype: str = "float32"
-    count_size: int | None = None  # `count` read on a prefix of a full set of this size
 
     @property
     def module(self) -> nn.Module:
@@ -172,7 +166,7 @@ class Critic:
         if self.kind == "mqn":
             return MQNCritic(
                 self.hidden, self.embed_dim, self.anchor, self.gap_weight, self.gap_scale,
-                self.nonneg, self.matmul_dtype, self.count_size,
+                self.nonneg, self.matmul_dtype,
             )
         raise ValueError(f"unknown critic kind {self.kind!r}; choose 'mqn' or 'iqn'")
 

@@ -119,10 +119,6 @@ class MQNCQRConfig:
     reaching a terminal goal worth more than reaching it (measured on PointMass)."""
     diagnostics_batch: int = 32
     """Samples of each minibatch used for the SPEC 5 diagnostics (0 turns them off)."""
-    penalty_prefix: bool = False
-    """Released MQN (`count`, `bottom`): read the penalty's random index from a prefix of the
-    sorted set padded to N/4, N/2, 3N/4 or N fractions instead of all N. Exact; about 3/8
-    less penalty work, but slower under a seed vmap (the switch then runs every branch)."""
     penalty_chunks: int = 1
     """Evaluate the penalty's sampled actions in this many chunks, recomputed in the backward
     pass (must divide 3 x num_penalty_actions for `cql`): same math, far less memory."""
@@ -215,32 +211,6 @@ def penalty_fraction(config: MQNCQRConfig, key, pred: Fractions, lead: tuple) ->
     return Fractions(tau, jnp.ones_like(tau), full=False), 0
 
 
-PREFIX_BUCKETS = 4
-
-
-def prefix_read(critic: Critic, params, obs, action, fractions: Fractions, index):
-    """Z at position `index` of a full sorted set, evaluating only a prefix of the set.
-
-    Under `count` with the bottom anchor, Z(tau_k) = b + sum_{j<=k} g_j / (10 N) depends on
-    the first k + 1 fractions only. The prefix is padded to one of PREFIX_BUCKETS static
-    sizes (a `lax.switch`), so on average 5/8 of the set is evaluated instead of all of it.
-    Exact; but under `vmap` with a batched index the switch evaluates every branch.
-    """
-    n = fractions.tau.shape[-1]
-    sizes = sorted({max(1, -(-n * (b + 1) // PREFIX_BUCKETS)) for b in range(PREFIX_BUCKETS)})
-    prefix_critic = dataclasses.replace(critic, count_size=n)
-
-    def branch(size):
-        def read(params):
-            part = Fractions(fractions.tau[..., :size], fractions.widths[..., :size], True)
-            z = prefix_critic.quantiles(params, obs, action, part)  # [E, ..., size]
-            return jnp.take(z, jnp.minimum(index, size - 1), axis=-1)
-        return read
-
-    bucket = jnp.searchsorted(jnp.asarray(sizes), index + 1)  # first size > index
-    return jax.lax.switch(bucket, [branch(size) for size in sizes], params)
-
-
 def penalty_values(config: MQNCQRConfig, critic: Critic, params, obs, ood_action,
                    fractions: Fractions, index):
     """Z_k(s, a_m, tau_c) of every sampled action. obs [B, S], ood_action [B, M, A] -> [E, B, M].
@@ -251,9 +221,6 @@ def penalty_values(config: MQNCQRConfig, critic: Critic, params, obs, ood_action
     fraction of the memory, for one more forward pass of the penalty.
     """
     def read(action):  # [B, m, A] -> [E, B, m]
-        if config.penalty_prefix and critic.kind == "mqn" and critic.gap_weight == "count" \
-                and critic.anchor == "bottom":
-            return prefix_read(critic, params, obs[:, None, :], action, fractions, index)
         return critic.quantiles(params, obs[:, None, :], action, fractions)[..., index]
 
     chunks = config.penalty_chunks
