@@ -12,7 +12,6 @@ import tempfile
 import time
 
 import jax
-import jax.numpy as jnp
 
 from mqncqr import bench
 from mqncqr.algos import cql
@@ -37,17 +36,7 @@ def main():
     # updates alone: one compiled block of 50 updates on a full buffer
     update_config = config.update_config
     state = cql.init(update_config, obs_dim, act_dim, jax.random.PRNGKey(0))
-    data = bench.random_data(100_000) if obs_dim == 11 else None
-    if data is None:
-        import numpy as np
-
-        from mqncqr.data.dataset import Batch
-
-        rng = np.random.default_rng(0)
-        data = Batch(*(jnp.asarray(x, jnp.float32) for x in (
-            rng.normal(size=(100_000, obs_dim)), rng.uniform(-1, 1, (100_000, act_dim)),
-            rng.normal(size=100_000), rng.normal(size=(100_000, obs_dim)),
-            np.zeros(100_000))))
+    data = bench.random_data(100_000, obs_dim, act_dim)
     block = _update_block(update_config, config.update_block)
     state, m = block(state, data, 100_000, jax.random.PRNGKey(1))
     jax.block_until_ready(m)

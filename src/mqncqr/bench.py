@@ -78,10 +78,10 @@ def matmul_ceiling(size: int = 2048, repeats: int = 5) -> float:
     return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
 
 
-def random_data(size: int) -> Batch:
-    """Hopper-sized random transitions on the device (the speed does not depend on them)."""
+def random_data(size: int, s: int = HOPPER["obs_dim"], a: int = HOPPER["act_dim"]) -> Batch:
+    """Random transitions on the device, hopper-sized by default (speed does not depend on
+    their values)."""
     rng = np.random.default_rng(0)
-    s, a = HOPPER["obs_dim"], HOPPER["act_dim"]
     return jax.device_put(Batch(
         rng.normal(size=(size, s)).astype(np.float32),
         rng.uniform(-1, 1, (size, a)).astype(np.float32),

@@ -121,10 +121,12 @@ def _file_task(spec: str, env_id: str | None, stochastic: str | None) -> Task:
     if variant != "none" and risky_task == "halfcheetah" and "expert" in Path(spec).name \
             and "medium" not in Path(spec).name:
         risky_task = "halfcheetah-expert"  # its own velocity threshold (SPEC 4.2)
-    if dataset.obs_dim != _OBS_DIMS[env_id] or dataset.act_dim != _ACT_DIMS[env_id]:
+    from mqncqr.data.relabel import ACT_DIMS, OBS_DIMS
+
+    dims = OBS_DIMS[RISKY_TASKS[env_id]], ACT_DIMS[RISKY_TASKS[env_id]]
+    if (dataset.obs_dim, dataset.act_dim) != dims:
         raise ValueError(f"{spec}: observations of width {dataset.obs_dim} and actions of "
-                         f"width {dataset.act_dim} do not match {env_id} "
-                         f"({_OBS_DIMS[env_id]}, {_ACT_DIMS[env_id]})")
+                         f"width {dataset.act_dim} do not match {env_id} {dims}")
 
     def make_dataset(size, seed):
         del size, seed  # a file is what it is
@@ -140,10 +142,6 @@ def _file_task(spec: str, env_id: str | None, stochastic: str | None) -> Task:
 
     return Task(spec, make_dataset, make_env, 1000, len(dataset),
                 reference=D4RL_REFERENCE.get(env_id))
-
-
-_OBS_DIMS = {"Hopper-v5": 11, "HalfCheetah-v5": 17, "Walker2d-v5": 17}
-_ACT_DIMS = {"Hopper-v5": 3, "HalfCheetah-v5": 6, "Walker2d-v5": 6}
 
 
 def is_builtin(name: str) -> bool:

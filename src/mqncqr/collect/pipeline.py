@@ -45,8 +45,7 @@ def rollouts(env_id: str, sample, params, size: int, seed: int, progress: bool =
         obs, _ = env.reset(seed=episode_seed(seed + 104_729, episode))
         ep_key = jax.random.fold_in(key, episode)
         for t in range(10**6):
-            action = np.asarray(sample(params, obs.astype(np.float32),
-                                       jax.random.fold_in(ep_key, t)))
+            action = np.asarray(sample(params, obs.astype(np.float32), ep_key, t))
             next_obs, reward, term, trunc, _ = env.step(action)
             count += 1
             full = count >= size

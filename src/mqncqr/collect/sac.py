@@ -148,7 +148,9 @@ def _update_block(config, n: int):
 
 def policy_functions(act_dim: int, hidden: int):
     actor = TanhGaussianActor(act_dim, hidden)
-    sample = jax.jit(lambda p, obs, key: tanh_gaussian_sample(key, *actor.apply(p, obs))[0])
+    # the step's key is folded in inside the compiled call: one dispatch per env step
+    sample = jax.jit(lambda p, obs, key, t: tanh_gaussian_sample(
+        jax.random.fold_in(key, t), *actor.apply(p, obs))[0])
     greedy = jax.jit(lambda p, obs: jnp.tanh(actor.apply(p, obs)[0]))
     return actor, sample, greedy
 
@@ -246,7 +248,7 @@ def train_sac(config: SACConfig, work: str | Path, progress: bool = True, stop=N
                     action = rng.uniform(-1, 1, act_dim).astype(np.float32)
                 else:
                     action = np.asarray(sample(state.actor_params, obs.astype(np.float32),
-                                               jax.random.fold_in(ep_key, t)))
+                                               ep_key, t))
                 next_obs, reward, term, trunc, _ = env.step(action)
                 rows.append((obs, action, reward, next_obs, float(term)))
                 ep_return += float(reward)

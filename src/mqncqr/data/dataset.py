@@ -23,6 +23,28 @@ class DatasetError(ValueError):
     """A dataset that cannot be used; the message names the source, the key and the problem."""
 
 
+def check_finite(value: np.ndarray, key: str, source: str) -> None:
+    """DatasetError naming the rows of `value` [T, ...] that hold NaN or inf."""
+    if value.size == 0:
+        return
+    bad = ~np.isfinite(value.reshape(len(value), -1).astype(np.float64)).all(axis=1)
+    if bad.any():
+        rows = np.flatnonzero(bad)
+        raise DatasetError(f"{source}: '{key}' has NaN or inf in {len(rows)} rows "
+                           f"(first: {rows[:5].tolist()})")
+
+
+def check_action_box(actions: np.ndarray, source: str) -> None:
+    """DatasetError naming the rows of `actions` [T, A] outside [-1, 1]."""
+    actions = np.asarray(actions, np.float64)
+    outside = (np.abs(actions) > 1.0 + 1e-6).any(axis=1)
+    if outside.any():
+        rows = np.flatnonzero(outside)
+        raise DatasetError(f"{source}: 'actions' lie outside the action box [-1, 1] in "
+                           f"{len(rows)} rows (first: {rows[:5].tolist()}; largest "
+                           f"|a| {np.abs(actions).max():.3g})")
+
+
 @dataclasses.dataclass
 class TransitionDataset:
     """(s, a, r, s', done) rows as float32 numpy arrays; actions scaled to [-1, 1]."""
@@ -63,11 +85,7 @@ class TransitionDataset:
             elif len(value) != n:
                 raise DatasetError(f"{self.source}: '{key}' has {len(value)} rows, "
                                    f"expected {n} like 'observations'")
-            bad = ~np.isfinite(value.reshape(len(value), -1)).all(axis=1)
-            if bad.any():
-                rows = np.flatnonzero(bad)
-                raise DatasetError(f"{self.source}: '{key}' has non-finite values in "
-                                   f"{len(rows)} rows (first: {rows[:5].tolist()})")
+            check_finite(value, key, self.source)
             setattr(self, key, value.astype(np.float32, copy=False))
         if n == 0:
             raise DatasetError(f"{self.source}: the dataset is empty")
@@ -75,11 +93,7 @@ class TransitionDataset:
             raise DatasetError(f"{self.source}: 'next_observations' has width "
                                f"{self.next_observations.shape[1]}, 'observations' "
                                f"{self.observations.shape[1]}")
-        outside = (np.abs(self.actions) > 1.0 + 1e-6).any(axis=1)
-        if outside.any():
-            rows = np.flatnonzero(outside)
-            raise DatasetError(f"{self.source}: 'actions' lie outside the action box [-1, 1] "
-                               f"in {len(rows)} rows (first: {rows[:5].tolist()})")
+        check_action_box(self.actions, self.source)
         if not np.isin(self.dones, (0.0, 1.0)).all():
             raise DatasetError(f"{self.source}: 'dones' must be 0 or 1")
 

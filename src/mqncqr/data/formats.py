@@ -19,7 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from mqncqr.data.dataset import DatasetError, TransitionDataset
+from mqncqr.data.dataset import (
+    DatasetError,
+    TransitionDataset,
+    check_action_box,
+    check_finite,
+)
 
 REQUIRED = ("observations", "actions", "rewards", "terminals")
 RANKS = dict(observations=2, actions=2, rewards=1, terminals=1, timeouts=1,
@@ -97,26 +102,6 @@ def check_arrays(arrays: dict, source: str) -> int:
                            f"{arrays['observations'].shape[1]}")
     check_action_box(arrays["actions"], source)
     return n
-
-
-def check_finite(value: np.ndarray, key: str, source: str) -> None:
-    """DatasetError naming the rows of `value` [T, ...] that hold NaN or inf."""
-    bad = ~np.isfinite(value.reshape(len(value), -1).astype(np.float64)).all(axis=1)
-    if bad.any():
-        rows = np.flatnonzero(bad)
-        raise DatasetError(f"{source}: '{key}' has NaN or inf in {len(rows)} rows "
-                           f"(first: {rows[:5].tolist()})")
-
-
-def check_action_box(actions: np.ndarray, source: str) -> None:
-    """DatasetError naming the rows of `actions` [T, A] outside [-1, 1]."""
-    actions = np.asarray(actions, np.float64)
-    outside = (np.abs(actions) > 1.0 + 1e-6).any(axis=1)
-    if outside.any():
-        rows = np.flatnonzero(outside)
-        raise DatasetError(f"{source}: 'actions' lie outside the action box [-1, 1] in "
-                           f"{len(rows)} rows (first: {rows[:5].tolist()}; largest "
-                           f"|a| {np.abs(actions).max():.3g})")
 
 
 def transitions(arrays: dict) -> dict:

@@ -26,8 +26,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from mqncqr.data.dataset import DatasetError
-from mqncqr.data.formats import check_action_box, check_finite
+from mqncqr.data.dataset import DatasetError, check_action_box, check_finite
 from mqncqr.envs.stochastic import (
     ENV_IDS,
     TASKS,
