@@ -6,6 +6,11 @@ compiled on its own with the hopper-sized shapes of a `mqncqr bench` case; FLOP 
 come from XLA's cost analysis of the lowered program, times from `repeats` calls after a
 warm-up. The sum of the parts is compared with the whole fused update.
 
+The by-fraction penalty (the default) is a loop whose length depends on the drawn index k,
+so it is timed at three indices, next to the whole-set penalty it replaces. XLA counts a
+loop body once: its GFLOP are those of the whole-set penalty plus the loop's difference at
+that index (`bench.by_fraction_flops` with V = k + 1).
+
     python scripts/profile_update.py --case mqn-cqr-cql --json docs/results/profile_mqn_cqr_cql.json
 """
 
@@ -22,7 +27,7 @@ import numpy as np
 from mqncqr import bench
 from mqncqr.algos import get_algorithm
 from mqncqr.algos.common import cql_penalty_actions
-from mqncqr.algos.mqn_cqr import penalty_fraction
+from mqncqr.algos.mqn_cqr import penalty_fraction, penalty_values
 from mqncqr.data.dataset import Batch
 from mqncqr.fractions import sample_fractions
 from mqncqr.io import write_json_atomic
@@ -84,12 +89,14 @@ def profile(case_name: str, repeats: int) -> dict:
                                     config.num_penalty_actions)
     ood_fr, index = penalty_fraction(config, key, pred, ood.shape[:2])
 
-    def penalty(params, batch):
-        def loss(p):
-            z_ood = critic.quantiles(p, batch.obs[:, None, :], ood, ood_fr)[..., index]
-            z = critic.quantiles(p, batch.obs, batch.actions, pred)
-            return jnp.sum(jax.vmap(cql_gap, in_axes=(0, None, 0))(z_ood, logq, z))
-        return jax.grad(loss)(params)
+    def penalty_pass(config, index):
+        def penalty(params, batch):
+            def loss(p):
+                z_ood = penalty_values(config, critic, p, batch.obs, ood, ood_fr, index)
+                z = critic.quantiles(p, batch.obs, batch.actions, pred)
+                return jnp.sum(jax.vmap(cql_gap, in_axes=(0, None, 0))(z_ood, logq, z))
+            return jax.grad(loss)(params)
+        return penalty
 
     risk = RiskMeasure.parse(config.risk)
 
@@ -104,11 +111,28 @@ def profile(case_name: str, repeats: int) -> dict:
     parts = {"td_target (forward)": (td_target, (state, batch, key)),
              "critic prediction (forward + backward)": (prediction, (state.critic_params,
                                                                      batch))}
+    loop_at = {}  # part name -> fractions the by-fraction loop visits there
     if config.penalty == "cql":
-        parts["cql penalty incl. data term (forward + backward)"] = (
-            penalty, (state.critic_params, batch))
+        whole_set = dataclasses.replace(config, penalty_by_fraction=False)
+        parts["cql penalty incl. data term, whole set (forward + backward)"] = (
+            penalty_pass(whole_set, index), (state.critic_params, batch))
+        if config.penalty_by_fraction and config.critic == "mqn":
+            n = config.n_quantiles
+            indices = (0, n // 2 - 1, n - 1) if config.gap_weight == "count" else (index,)
+            for k in indices:
+                name = f"cql penalty incl. data term, by fraction, k = {k}"
+                parts[name] = (penalty_pass(config, k), (state.critic_params, batch))
+                loop_at[name] = k + 1 if config.gap_weight == "count" else config.grid_size
     parts["actor risk (forward + backward)"] = (actor_pass, (state.actor_params, batch))
     results = {name: _measure(fn, args, repeats) for name, (fn, args) in parts.items()}
+    whole_name = "cql penalty incl. data term, whole set (forward + backward)"
+    for name, visited in loop_at.items():  # XLA counted the loop bodies once
+        n_set = config.n_quantiles if config.gap_weight == "count" else config.grid_size
+        column = bench.penalty_column_flops(config) / 1e9
+        results[name]["gflop"] = results[whole_name]["gflop"] + column * (4 * visited
+                                                                          - 3 * n_set)
+        results[name]["gflops_per_s"] = results[name]["gflop"] / results[name]["seconds"]
+        results[name]["fractions_visited"] = visited
     whole = bench.bench_case(case_name, case, scan_steps=2, repeats=repeats)
     return {"case": case_name, "config": dataclasses.asdict(config), "parts": results,
             "whole_update": {"gflop": whole["gflop_per_update"],

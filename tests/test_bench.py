@@ -41,3 +41,32 @@ def test_every_default_case_builds_a_valid_config():
         config = get_algorithm(case.algo).default_config()
         dataclasses.replace(config, **dict(case.overrides)).validate()
     assert {"mqn-cqr-cql", "mqn-cqr-cql-fast", "mqn-cqr-paper", "sac"} <= set(bench.CASES)
+
+
+def test_by_fraction_flops_matches_the_third_layer_of_the_full_set_program():
+    """The loop's correction is built from one fraction's third-layer matmul; XLA's count of
+    the full-set penalty (forward + backward) must be about 3 N of them (the third layer
+    dominates at this width), and the correction follows 4 V - 3 N."""
+    from mqncqr.algos import mqn_cqr
+    from mqncqr.fractions import sample_fractions
+
+    config = mqn_cqr.MQNCQRConfig(**dict(bench.RELEASED_MQN), hidden=128, embed_dim=8,
+                                  n_quantiles=8, batch_size=8, num_penalty_actions=2,
+                                  penalty_by_fraction=False)
+    critic = config.critic_net
+    params = critic.init(jax.random.PRNGKey(0), 3, 2)
+    obs, ood = jnp.ones((8, 3)), jnp.zeros((8, 6, 2))
+    pred = sample_fractions("iqn", jax.random.PRNGKey(1), 8, 8)
+    fractions, index = mqn_cqr.penalty_fraction(config, jax.random.PRNGKey(2), pred, (8, 6))
+    grad = jax.grad(lambda p: jnp.sum(mqn_cqr.penalty_values(
+        config, critic, p, obs, ood, fractions, index)))
+    cost = jax.jit(grad).lower(params).cost_analysis()
+    cost = cost[0] if isinstance(cost, list | tuple) else cost
+    column = 2 * 2 * 8 * 6 * 128**2  # what by_fraction_flops charges per fraction
+    assert 3 * 8 * column <= cost["flops"] <= 1.5 * 3 * 8 * column
+    on = dataclasses.replace(config, penalty_by_fraction=True)
+    assert bench.by_fraction_flops(config) == 0.0
+    assert bench.by_fraction_flops(on) == column * (4 * 4.5 - 3 * 8)
+    width = dataclasses.replace(on, anchor="median", gap_weight="width", grid_size=8)
+    assert bench.by_fraction_flops(width) == column * (4 * 8 - 3 * 8)
+    assert bench.by_fraction_flops(dataclasses.replace(on, anchor="median")) is None

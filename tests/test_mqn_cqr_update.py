@@ -246,7 +246,7 @@ def test_chunked_recomputed_penalty_equals_the_direct_one(overrides):
     ood = jnp.asarray(rng.uniform(-1, 1, (BATCH, 6, ACT_DIM)), jnp.float32)
     results = []
     for chunks in (1, 3):
-        config = _config(**overrides, penalty_chunks=chunks)
+        config = _config(**overrides, penalty_chunks=chunks, penalty_by_fraction=False)
         pred = mqn_cqr.sample_fractions(config.fraction_scheme, jax.random.PRNGKey(0), BATCH,
                                         config.n_quantiles)
         fractions, index = mqn_cqr.penalty_fraction(config, jax.random.PRNGKey(1), pred,
@@ -264,3 +264,49 @@ def test_chunked_recomputed_penalty_equals_the_direct_one(overrides):
     np.testing.assert_allclose(z3, z1, rtol=1e-5, atol=1e-6)
     for a, b in zip(g1, g3, strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
+
+
+def _penalty_reading(config, state, obs, ood):
+    """Values and critic gradients of the penalty's Z under `config`."""
+    pred = mqn_cqr.sample_fractions(config.fraction_scheme, jax.random.PRNGKey(0), BATCH,
+                                    config.n_quantiles)
+    fractions, index = mqn_cqr.penalty_fraction(config, jax.random.PRNGKey(1), pred,
+                                                ood.shape[:2])
+
+    def total(params):
+        z = mqn_cqr.penalty_values(config, config.critic_net, params, obs, ood, fractions,
+                                   index)
+        return jnp.sum(jnp.sin(z)), z
+
+    (_, z), grads = jax.jit(jax.value_and_grad(total, has_aux=True))(state.critic_params)
+    return np.asarray(z), _leaves(grads)
+
+
+@pytest.mark.parametrize("overrides", [dict(), RELEASED, dict(RELEASED, anchor="median"),
+                                       dict(RELEASED, penalty="paper")])
+def test_penalty_by_fraction_equals_the_whole_set(overrides, monkeypatch):
+    """The by-fraction penalty (the default) against the whole set at once, in one block and
+    in several blocks of the batch: same values, same gradients."""
+    state = _initial_state("mqn")
+    rng = np.random.default_rng(12)
+    obs = jnp.asarray(rng.standard_normal((BATCH, OBS_DIM)), jnp.float32)
+    ood = jnp.asarray(rng.uniform(-1, 1, (BATCH, 6, ACT_DIM)), jnp.float32)
+    z_ref, g_ref = _penalty_reading(_config(**overrides, penalty_by_fraction=False), state,
+                                    obs, ood)
+    monkeypatch.setattr(mqn_cqr, "PENALTY_MIN_ROWS", 1)
+    for blocks in (1, 4):
+        config = _config(**overrides, penalty_batch_blocks=blocks)
+        assert mqn_cqr.penalty_blocks(BATCH, 6, blocks) == blocks
+        z, g = _penalty_reading(config, state, obs, ood)
+        np.testing.assert_allclose(z, z_ref, rtol=1e-5, atol=1e-5)
+        for a, b in zip(g_ref, g, strict=True):
+            np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
+
+
+@given(batch=st.integers(1, 300), actions=st.integers(1, 40), most=st.integers(1, 16),
+       min_rows=st.integers(1, 2000))
+def test_penalty_blocks_is_the_largest_allowed_divisor(batch, actions, most, min_rows):
+    blocks = mqn_cqr.penalty_blocks(batch, actions, most, min_rows)
+    allowed = [d for d in range(1, min(most, batch) + 1)
+               if batch % d == 0 and (batch // d) * actions >= min_rows]
+    assert blocks == (max(allowed) if allowed else 1)

@@ -28,6 +28,7 @@ from mqncqr.networks import (
     mqn_offsets,
     tanh_gaussian_log_prob,
     tanh_gaussian_sample,
+    weighted_column_sum,
 )
 
 B, N = 32, 32
@@ -419,3 +420,118 @@ def test_a_shared_penalty_fraction_embedded_once_equals_one_per_input(mqn_params
     once, every = (np.asarray(v) for v in _shared_tau_readings(mqn_params, obs, act, tau_c))
     assert once.shape == every.shape == (2, 4, 6, 1)
     np.testing.assert_allclose(once, every, rtol=1e-5, atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------
+# 8. reading one index of a full set one fraction at a time (Critic.read_index)
+# ---------------------------------------------------------------------------------------------
+
+_KINDS = [("iqn", "bottom", "count", "relu")] + [("mqn",) + combo for combo in COMBOS]
+
+
+@functools.partial(jax.jit, static_argnums=(0,))
+def _read_both_ways(kind, params, obs, act, tau, index):
+    """Values and parameter gradients of Z[..., index], by the whole set and by read_index."""
+    critic = _critic(kind=kind[0], anchor=kind[1], gap_weight=kind[2], nonneg=kind[3])
+    whole = lambda p: critic.quantiles(p, obs, act, Fractions(tau, jnp.ones_like(tau), True))[  # noqa: E731
+        ..., index]
+    by_fraction = lambda p: critic.read_index(p, obs, act, tau, index)  # noqa: E731
+    out = []
+    for read in (whole, by_fraction):
+        value, grads = jax.value_and_grad(lambda p, read=read: jnp.sum(jnp.sin(read(p))))(params)
+        out.append((read(params), grads))
+    return out
+
+
+@pytest.mark.parametrize("kind", _KINDS)
+@settings(max_examples=6, deadline=None)
+@given(seed=SEEDS, index=st.integers(0, 7))
+def test_read_index_equals_the_whole_set_reading(mqn_params, iqn_params, kind, seed, index):
+    """Same values and gradients, for every critic option and index; the sampled actions
+    share each state's fractions, as in the penalty ([B, 1, N] against [B, M, A])."""
+    params = iqn_params if kind[0] == "iqn" else mqn_params
+    rng = np.random.default_rng(seed)
+    obs = rng.standard_normal((4, 1, OBS)).astype(np.float32)
+    act = rng.uniform(-1, 1, (4, 3, ACT)).astype(np.float32)
+    tau = np.sort(rng.uniform(0.01, 0.99, (4, 1, 8)), axis=-1).astype(np.float32)
+    (z_whole, g_whole), (z_cols, g_cols) = _read_both_ways(kind, params, obs, act, tau, index)
+    assert z_cols.shape == (2, 4, 3)
+    np.testing.assert_allclose(z_cols, z_whole, rtol=1e-5, atol=1e-5)
+    for a, b in zip(jax.tree.leaves(g_whole), jax.tree.leaves(g_cols), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
+
+
+@pytest.mark.parametrize("index", [0, 3, 7])
+def test_read_index_never_visits_fractions_past_the_bottom_anchors_index(mqn_params, index):
+    """Under the bottom anchor Z_k needs j <= k only: fractions after k are set to NaN, which
+    would poison the value if the loop evaluated them."""
+    rng = np.random.default_rng(index)
+    obs = rng.standard_normal((4, 1, OBS)).astype(np.float32)
+    act = rng.uniform(-1, 1, (4, 3, ACT)).astype(np.float32)
+    tau = np.sort(rng.uniform(0.01, 0.99, (4, 1, 8)), axis=-1).astype(np.float32)
+    poisoned = tau.copy()
+    poisoned[..., index + 1:] = np.nan
+    kind = ("mqn", "bottom", "count", "relu")
+    (z_whole, _), _ = _read_both_ways(kind, mqn_params, obs, act, tau, index)
+    critic = _critic(anchor="bottom", gap_weight="count", nonneg="relu")
+    z = critic.read_index(mqn_params, obs, act, poisoned, index)
+    np.testing.assert_allclose(z, z_whole, rtol=1e-5, atol=1e-5)
+
+
+@settings(max_examples=20, deadline=None)
+@given(data=st.data())
+def test_weighted_column_sum_gradients_match_the_direct_sum(data):
+    """The custom backward pass of the fraction loop against autodiff of the plain sum, with
+    NaN in every fraction outside the weighted range (never read, forward or backward)."""
+    n = data.draw(st.integers(1, 6))
+    first = data.draw(st.integers(0, n - 1))
+    last = data.draw(st.integers(first, n - 1))
+    rng = np.random.default_rng(data.draw(SEEDS))
+    weights = rng.uniform(0.5, 2, (3, 1, n)).astype(np.float32)
+    weights[..., :first] = 0
+    weights[..., last + 1:] = 0
+    weights[1, ..., first] = 0  # a zero inside the range for one input is still summed
+    psi = rng.standard_normal((3, 2, 4)).astype(np.float32)
+    phi = rng.standard_normal((3, 1, n, 4)).astype(np.float32)
+    params = {"w": rng.standard_normal((4, 4)).astype(np.float32)}
+    mix = lambda p, s, f: (s * f) @ p["w"]  # noqa: E731
+    column = lambda p, y: jnp.sum(jnp.tanh(y) * y, -1)  # noqa: E731
+
+    def direct(p, s, f):
+        return sum(weights[..., j] * column(p, mix(p, s, f[..., j, :]))
+                   for j in range(first, last + 1))
+
+    poisoned = phi.copy()
+    poisoned[..., :first, :] = np.nan
+    poisoned[..., last + 1:, :] = np.nan
+    cot = rng.standard_normal((3, 2)).astype(np.float32)
+    loss = lambda fn, f: lambda p, s, f=f: jnp.sum(cot * fn(p, s, f))  # noqa: E731
+    looped = lambda p, s, f: weighted_column_sum(mix, column, p, s, f, weights)  # noqa: E731
+    value, grads = jax.value_and_grad(loss(looped, poisoned), argnums=(0, 1))(params, psi)
+    ref_value, ref_grads = jax.value_and_grad(loss(direct, phi), argnums=(0, 1))(params, psi)
+    np.testing.assert_allclose(value, ref_value, rtol=1e-5, atol=1e-5)
+    for a, b in zip(jax.tree.leaves(ref_grads), jax.tree.leaves(grads), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4)
+    d_phi = jax.grad(lambda f: jnp.sum(cot * looped(params, psi, f)))(poisoned)
+    ref_d_phi = jax.grad(lambda f: jnp.sum(cot * direct(params, psi, f)))(phi)
+    np.testing.assert_allclose(d_phi, ref_d_phi, rtol=1e-4, atol=1e-4)  # zero outside
+
+
+@settings(max_examples=25, deadline=None)
+@given(n=st.integers(1, 12), data=st.data())
+def test_offset_weights_reproduce_the_offsets(n, data):
+    """Z_k = base + sum_j w_j g_j: the weights applied to any gaps give offset k."""
+    anchor = data.draw(st.sampled_from(ANCHORS))
+    gap_weight = data.draw(st.sampled_from(GAP_WEIGHTS))
+    index = data.draw(st.integers(0, n - 1))
+    tau = np.sort(data.draw(hnp.arrays(np.float64, (3, n), elements=st.floats(0.001, 0.999))),
+                  axis=-1).astype(np.float32)
+    gaps = data.draw(hnp.arrays(np.float64, (3, n), elements=st.floats(0, 10))).astype(np.float32)
+    critic = _critic(anchor=anchor, gap_weight=gap_weight)
+    weights = np.asarray(critic.offset_weights(jnp.asarray(tau), index))
+    offsets = np.asarray(mqn_offsets(jnp.asarray(gaps), jnp.asarray(tau), anchor, gap_weight, C))
+    np.testing.assert_allclose(np.sum(weights * gaps, -1), offsets[:, index], rtol=1e-4,
+                               atol=1e-4)
+    if anchor == "bottom" and gap_weight == "count":  # closed form: 1/(10N) up to the index
+        np.testing.assert_allclose(weights, np.where(np.arange(n) <= index, 1 / (10 * n), 0)
+                                   * np.ones((3, 1)), rtol=1e-6)

@@ -7,6 +7,11 @@ but not yet optimised: the cost analysis of a compiled `lax.scan` counts its bod
 once per iteration, and on the CPU backend it misses matmuls fused into library calls.
 A case with several seeds runs them vmapped in one program; its updates/s counts updates of
 every seed (seed-updates per second).
+
+The by-fraction penalty of an MQN (`penalty_by_fraction`) is a `while_loop` whose trip count
+is drawn every update; XLA counts its body once. Such a case is counted on the equivalent
+full-set program (`gflop_full_set`) and `gflop_per_update` adds the expected difference of
+the loop's third-layer matmuls (:func:`by_fraction_flops`): the work actually run, on average.
 """
 
 from __future__ import annotations
@@ -39,10 +44,17 @@ class Case:
 CASES = {
     # the released code's settings: hopper sizes, batch 256, N = N' = 32, hidden 256,
     # 30 penalty actions, twin critics, Lagrange on, released MQN (bottom, count, ReLU)
-    "mqn-cqr-cql": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql").items())),
-    # the same math with the penalty's 30 actions in 3 chunks recomputed in the backward pass
-    "mqn-cqr-cql-lowmem": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql",
-                                                     penalty_chunks=3).items())),
+    # (the penalty read one fraction at a time, the default; 4 updates per call because the
+    # loop's length is drawn every update)
+    "mqn-cqr-cql": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql").items()),
+                        scan_steps=4),
+    # the same math evaluating the penalty's whole set of fractions at once (the reference)
+    "mqn-cqr-cql-whole-set": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql",
+                                                        penalty_by_fraction=False).items()),
+                                  scan_steps=4),
+    "mqn-cqr-cql-bf16": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql",
+                                                   matmul_dtype="bfloat16").items()),
+                             scan_steps=4),
     # the documented faster configuration (SPEC 7's mqn-cqr-cql-fast): the project's default
     # MQN (median, width, softplus), whose penalty reads its single tau_c through a small grid
     # of 8 cells instead of the full sorted set of 32 fractions
@@ -102,6 +114,31 @@ def update_flops(algo, config, state, batch, key) -> float | None:
         return None
 
 
+def penalty_column_flops(config) -> float:
+    """FLOP of one fraction's third-layer matmul over the penalty's actions, both critics."""
+    actions = 3 * config.num_penalty_actions if config.penalty == "cql" else 1
+    return 2 * 2 * config.batch_size * actions * config.hidden**2
+
+
+def by_fraction_flops(config) -> float | None:
+    """Expected FLOP the by-fraction penalty runs minus those of the full-set program it
+    replaces. The loop visits V of the set's N fractions and runs 4 third-layer matmul
+    passes on each (forward, recomputed forward, two backward) where the full set runs 3 on
+    all N; the rest of the penalty is the same. 0 when the loop is not used, None when V is
+    not known in closed form (the median anchor under `count`)."""
+    if (not getattr(config, "penalty_by_fraction", False) or config.critic != "mqn"
+            or config.penalty == "none"):
+        return 0.0
+    column = penalty_column_flops(config)
+    if config.gap_weight == "width":  # tau_c and its grid: all G cells are needed
+        n_set = visited = config.grid_size
+    elif config.anchor == "bottom":  # index k uniform on 0..N-1 needs k + 1 fractions
+        n_set, visited = config.n_quantiles, (config.n_quantiles + 1) / 2
+    else:
+        return None
+    return column * (4 * visited - 3 * n_set)
+
+
 def bench_case(name: str, case: Case, scan_steps: int | None = None, repeats: int = 3,
                data_size: int = 100_000) -> dict:
     """updates/s after compilation, FLOP per update, peak memory; `scan_steps` overrides the
@@ -117,11 +154,15 @@ def bench_case(name: str, case: Case, scan_steps: int | None = None, repeats: in
         config, s, a, keys[0])
     head = jax.tree.map(lambda x: x[: config.batch_size], data)
     one = jax.tree.map(lambda x: x[0], state) if seeds else state
-    # a lax.map / scan body is counted once by the cost analysis, so chunked penalties are
-    # counted on the equivalent unchunked program (their recomputation is not counted)
-    flops_config = (dataclasses.replace(config, penalty_chunks=1)
-                    if getattr(config, "penalty_chunks", 1) > 1 else config)
-    flops = update_flops(algo, flops_config, one, head, jax.random.PRNGKey(0))
+    # a lax.map / scan / while body is counted once by the cost analysis, so chunked and
+    # by-fraction penalties are counted on the equivalent full-set program (the chunks'
+    # recomputation is not counted; the by-fraction loop's difference is added below)
+    flops_config = config
+    if getattr(config, "penalty_chunks", 1) > 1 or getattr(config, "penalty_by_fraction", False):
+        flops_config = dataclasses.replace(config, penalty_chunks=1, penalty_by_fraction=False)
+    full_set = update_flops(algo, flops_config, one, head, jax.random.PRNGKey(0))
+    loop = by_fraction_flops(config) if hasattr(config, "penalty_by_fraction") else 0.0
+    flops = None if full_set is None or loop is None else full_set + loop
     chunk = make_train_chunk(algo, config, scan_steps, seeds)
     key = jax.random.split(jax.random.PRNGKey(1), case.seeds) if seeds else jax.random.PRNGKey(1)
     compiled = chunk.lower(state, data, key).compile()
@@ -142,6 +183,7 @@ def bench_case(name: str, case: Case, scan_steps: int | None = None, repeats: in
                    + memory.temp_size_in_bytes) / 2**20
     return {"name": name, "algo": algo.name, "seeds": case.seeds, "updates_per_s": ups,
             "gflop_per_update": gflop,
+            "gflop_full_set": None if full_set is None else full_set / 1e9,
             "achieved_gflops": None if gflop is None else gflop * ups,
             "peak_memory_mb": peak_mb, "config": dataclasses.asdict(config),
             "scan_steps": scan_steps, "repeats": repeats}

@@ -8,6 +8,7 @@ input; reading quantiles anywhere else (single fractions, sets on (0, eta)) goes
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import flax.linen as nn
@@ -39,22 +40,47 @@ NONNEGS = ("relu", "softplus")
 
 
 class QuantileTrunk(nn.Module):
-    """psi(s,a) * phi(tau) -> h -> out, the shared body of IQN and MQN (released code)."""
+    """psi(s,a) * phi(tau) -> h -> out, the shared body of IQN and MQN (released code).
+
+    Its three stages are methods so that a reader of one quantile can evaluate the last
+    stage one fraction at a time (:meth:`Critic.read_index`); the layer names are those of
+    the compact form (Dense_0 ... Dense_3), so parameters are unchanged.
+    """
 
     hidden: int = 256
     embed_dim: int = 64
     matmul_dtype: str = "float32"  # of the three hidden layers, where the cost is
 
-    @nn.compact
-    def __call__(self, obs, act, tau):  # obs [..., S], act [..., A], tau [..., N]
-        dense = lambda: _dense(self.hidden, self.matmul_dtype)  # noqa: E731
+    def setup(self):
+        self.Dense_0 = _dense(self.hidden, self.matmul_dtype)  # psi
+        self.LayerNorm_0 = nn.LayerNorm()
+        self.Dense_1 = _dense(self.hidden, self.matmul_dtype)  # phi
+        self.LayerNorm_1 = nn.LayerNorm()
+        self.Dense_2 = _dense(self.hidden, self.matmul_dtype)  # the product's layer
+        self.LayerNorm_2 = nn.LayerNorm()
+        self.Dense_3 = nn.Dense(1)
+
+    def state_action_features(self, obs, act):  # obs [..., S], act [..., A] -> psi [..., H]
         x = jnp.concatenate([obs, act], axis=-1)  # [..., S+A]
-        psi = nn.relu(nn.LayerNorm()(dense()(x)))  # [..., H]
+        return nn.relu(self.LayerNorm_0(self.Dense_0(x)))
+
+    def fraction_features(self, tau):  # tau [..., N] -> phi [..., N, H]
         i = jnp.arange(1, self.embed_dim + 1, dtype=tau.dtype)  # [E]
         cos = jnp.cos(math.pi * i * tau[..., None])  # [..., N, E]
-        phi = nn.sigmoid(nn.LayerNorm()(dense()(cos)))  # [..., N, H]
-        h = nn.relu(nn.LayerNorm()(dense()(psi[..., None, :] * phi)))  # [..., N, H]
-        return nn.Dense(1)(h)[..., 0]  # [..., N]
+        return nn.sigmoid(self.LayerNorm_1(self.Dense_1(cos)))
+
+    def mix(self, psi, phi):  # psi, phi broadcastable [..., H] -> [..., H]: the big matmul
+        return self.Dense_2(psi * phi)
+
+    def finish(self, y):  # [..., H] -> [...]
+        return self.Dense_3(nn.relu(self.LayerNorm_2(y)))[..., 0]
+
+    def head(self, psi, phi):  # psi, phi broadcastable [..., H] -> [...]
+        return self.finish(self.mix(psi, phi))
+
+    def __call__(self, obs, act, tau):  # obs [..., S], act [..., A], tau [..., N]
+        psi = self.state_action_features(obs, act)  # [..., H]
+        return self.head(psi[..., None, :], self.fraction_features(tau))  # [..., N]
 
 
 class IQNCritic(nn.Module):
@@ -64,9 +90,14 @@ class IQNCritic(nn.Module):
     embed_dim: int = 64
     matmul_dtype: str = "float32"
 
-    @nn.compact
+    def setup(self):
+        self.QuantileTrunk_0 = QuantileTrunk(self.hidden, self.embed_dim, self.matmul_dtype)
+
+    def column(self, y):  # mixed features [..., H] -> [...] (an IQN's quantile itself)
+        return self.QuantileTrunk_0.finish(y)
+
     def __call__(self, obs, act, tau):  # -> [..., N]
-        return QuantileTrunk(self.hidden, self.embed_dim, self.matmul_dtype)(obs, act, tau)
+        return self.QuantileTrunk_0(obs, act, tau)
 
 
 def mqn_offsets(gaps, tau, anchor: str, gap_weight: str, gap_scale: float):
@@ -112,18 +143,31 @@ class MQNCritic(nn.Module):
     nonneg: str = "softplus"
     matmul_dtype: str = "float32"
 
-    @nn.compact
-    def __call__(self, obs, act, tau):  # obs [..., S], act [..., A], tau [..., N] sorted
-        raw = QuantileTrunk(self.hidden, self.embed_dim, self.matmul_dtype)(obs, act, tau)
+    def setup(self):
+        self.QuantileTrunk_0 = QuantileTrunk(self.hidden, self.embed_dim, self.matmul_dtype)
+        # the base value b(s, a); names as the compact form gave them (output layer first)
+        self.Dense_0 = nn.Dense(1)
+        self.LayerNorm_0 = nn.LayerNorm()
+        self.Dense_1 = nn.Dense(self.hidden)
+
+    def column(self, y):  # mixed features [..., H] -> [...] non-negative gaps
+        raw = self.QuantileTrunk_0.finish(y)
         if self.nonneg == "relu":
-            gaps = nn.relu(raw)
-        elif self.nonneg == "softplus":
-            gaps = nn.softplus(raw)
-        else:
-            raise ValueError(f"unknown nonneg {self.nonneg!r}; choose one of {NONNEGS}")
+            return nn.relu(raw)
+        if self.nonneg == "softplus":
+            return nn.softplus(raw)
+        raise ValueError(f"unknown nonneg {self.nonneg!r}; choose one of {NONNEGS}")
+
+    def base(self, obs, act):  # -> [..., 1]
         x = jnp.concatenate([obs, act], axis=-1)
-        base = nn.Dense(1)(nn.relu(nn.LayerNorm()(nn.Dense(self.hidden)(x))))  # [..., 1]
-        return base + mqn_offsets(gaps, tau, self.anchor, self.gap_weight, self.gap_scale)
+        return self.Dense_0(nn.relu(self.LayerNorm_0(self.Dense_1(x))))
+
+    def __call__(self, obs, act, tau):  # obs [..., S], act [..., A], tau [..., N] sorted
+        trunk = self.QuantileTrunk_0
+        psi = trunk.state_action_features(obs, act)  # [..., H]
+        gaps = self.column(trunk.mix(psi[..., None, :], trunk.fraction_features(tau)))  # [.., N]
+        return self.base(obs, act) + mqn_offsets(gaps, tau, self.anchor, self.gap_weight,
+                                                 self.gap_scale)
 
 
 def _grid_union(tau, anchor_tau: float, grid_size: int):
@@ -199,13 +243,124 @@ class Critic:
                     "an MQN with gap_weight='count' can only be read inside a full sorted set "
                     "of fractions on (0, 1); use gap_weight='width' to read partial sets"
                 )
-            tau, gather = _grid_union(tau, 0.5 if self.anchor == "median" else 0.0,
-                                      self.grid_size)
+            tau, gather = self.grid_union(tau)
         z = jax.vmap(self.evaluate_sorted, in_axes=(0, None, None, None))(params, obs, act, tau)
         if gather is not None:
             z = jnp.take_along_axis(z, jnp.broadcast_to(gather, z.shape[:-1] + gather.shape[-1:]),
                                     -1)
         return z
+
+
+    def grid_union(self, tau):
+        """Fractions tau [..., K] joined with the `grid_size` - 1 points between the anchor and
+        them: (union [..., K + G - 1], positions of tau in it [..., K])."""
+        return _grid_union(tau, 0.5 if self.anchor == "median" else 0.0, self.grid_size)
+
+    def offset_weights(self, tau, index):
+        """w with Z(tau)[..., index] = base + sum_j w_j column_j (the offsets are linear in
+        the gaps). tau [..., N], index an int or an array of tau's lead shape -> [..., N]."""
+        one_hot = jnp.broadcast_to(jax.nn.one_hot(index, tau.shape[-1], dtype=tau.dtype),
+                                   tau.shape)
+        if self.kind == "iqn":
+            return one_hot
+        offsets = lambda g: mqn_offsets(g, tau, self.anchor, self.gap_weight,  # noqa: E731
+                                        self.gap_scale)
+        return jax.vjp(offsets, jnp.zeros_like(tau))[1](one_hot)[0]
+
+    def read_index(self, params, obs, act, tau, index):
+        """Z at position `index` of the sorted set tau, for every ensemble member. -> [E, ...].
+
+        The same number as ``quantiles(...)[..., index]`` on a full set, evaluated one fraction
+        at a time (:func:`weighted_column_sum`): only the fractions between the first and the
+        last with a non-zero weight are visited (under the bottom anchor, j <= index), and the
+        largest live activations are one fraction's [..., H] instead of the set's [..., N, H].
+        """
+        module = self.module
+        inputs = jnp.broadcast_shapes(obs.shape[:-1], act.shape[:-1])
+        obs = jnp.broadcast_to(obs, inputs + obs.shape[-1:])
+        act = jnp.broadcast_to(act, inputs + act.shape[-1:])
+        weights = jax.lax.stop_gradient(self.offset_weights(tau, index))  # [..., N]
+
+        def one(p):  # one ensemble member -> [...]
+            psi = module.apply(p, obs, act, method=lambda m, o, a:
+                               m.QuantileTrunk_0.state_action_features(o, a))  # [..., H]
+            phi = module.apply(p, tau, method=lambda m, t:
+                               m.QuantileTrunk_0.fraction_features(t))  # [..., N, H]
+            mix = lambda p, psi, phi_j: module.apply(  # noqa: E731
+                p, psi, phi_j, method=lambda m, s, f: m.QuantileTrunk_0.mix(s, f))
+            column = lambda p, y: module.apply(p, y, method="column")  # noqa: E731
+            total = weighted_column_sum(mix, column, p, psi, phi, weights)
+            if self.kind == "mqn":
+                total = total + module.apply(p, obs, act, method="base")[..., 0]
+            return total
+
+        return jax.vmap(one)(params)
+
+
+def _column_range(weights):
+    """First and last fraction (last axis) with a non-zero weight for any input."""
+    used = jnp.any(weights != 0, axis=tuple(range(weights.ndim - 1)))  # [N]
+    n = used.shape[0]
+    first = jnp.argmax(used)
+    last = n - 1 - jnp.argmax(used[::-1])
+    return first, jnp.where(jnp.any(used), last, first - 1)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def weighted_column_sum(mix, column, params, psi, phi, weights):
+    """sum_j weights_j * column(params, mix(params, psi, phi_j)) over the fractions j that
+    carry weight.
+
+    psi [..., H], phi [..., N, H], weights [..., N] (not differentiated) -> [...].
+    A `while_loop` visits only the used range of j, so skipped fractions cost nothing. The
+    backward pass recomputes each visited fraction's forward: one more forward pass (4
+    column passes per fraction instead of 3), but every tensor stays the size of one
+    fraction. (Keeping the matmul outputs for the backward pass instead was 1.6x slower
+    here: the loop then carries, and copies, the buffer that holds them.)
+    """
+    return _column_sum_forward(mix, column, params, psi, phi, weights)
+
+
+def _column_sum_forward(mix, column, params, psi, phi, weights):
+    first, last = _column_range(weights)
+    shape = jnp.broadcast_shapes(psi.shape[:-1], weights.shape[:-1])
+
+    def body(state):
+        j, total = state
+        y = mix(params, psi, jnp.take(phi, j, axis=-2))  # [..., H]
+        return j + 1, total + jnp.take(weights, j, axis=-1) * column(params, y)
+
+    _, total = jax.lax.while_loop(lambda state: state[0] <= last, body,
+                                  (first, jnp.zeros(shape, psi.dtype)))
+    return total
+
+
+def _column_sum_fwd(mix, column, params, psi, phi, weights):
+    return (_column_sum_forward(mix, column, params, psi, phi, weights),
+            (params, psi, phi, weights))
+
+
+def _column_sum_bwd(mix, column, residuals, cotangent):
+    params, psi, phi, weights = residuals
+    first, last = _column_range(weights)
+
+    def body(state):
+        j, d_params, d_psi, d_phi = state
+        w_j = jnp.take(weights, j, axis=-1)
+        phi_j = jnp.take(phi, j, axis=-2)
+        _, vjp = jax.vjp(lambda p, s, f: w_j * column(p, mix(p, s, f)), params, psi, phi_j)
+        g_params, g_psi, g_phi = vjp(cotangent)
+        d_phi = jax.lax.dynamic_update_index_in_dim(d_phi, g_phi, j, axis=phi.ndim - 2)
+        return j + 1, jax.tree.map(jnp.add, d_params, g_params), d_psi + g_psi, d_phi
+
+    zeros = lambda tree: jax.tree.map(jnp.zeros_like, tree)  # noqa: E731
+    _, d_params, d_psi, d_phi = jax.lax.while_loop(
+        lambda state: state[0] <= last, body,
+        (first, zeros(params), jnp.zeros_like(psi), jnp.zeros_like(phi)))
+    return d_params, d_psi, d_phi, jnp.zeros_like(weights)
+
+
+weighted_column_sum.defvjp(_column_sum_fwd, _column_sum_bwd)
 
 
 RELEASED_CRITIC = dict(anchor="bottom", gap_weight="count", nonneg="relu")

@@ -119,6 +119,14 @@ class MQNCQRConfig:
     reaching a terminal goal worth more than reaching it (measured on PointMass)."""
     diagnostics_batch: int = 32
     """Samples of each minibatch used for the SPEC 5 diagnostics (0 turns them off)."""
+    penalty_by_fraction: bool = True
+    """MQN: read the penalty's quantile (an index of a full sorted set under `count`, tau_c
+    through its grid under `width`) one fraction at a time, visiting only the fractions it
+    depends on (j <= index under the bottom anchor), in blocks of the batch: the same values
+    and gradients as evaluating the whole set at once (off), faster and far smaller here."""
+    penalty_batch_blocks: int = 8
+    """Most blocks of the batch for `penalty_by_fraction` (see `penalty_blocks`): small blocks
+    keep one fraction's activations in cache."""
     penalty_chunks: int = 1
     """Evaluate the penalty's sampled actions in this many chunks, recomputed in the backward
     pass (must divide 3 x num_penalty_actions for `cql`): same math, far less memory."""
@@ -136,7 +144,8 @@ class MQNCQRConfig:
                 raise ValueError(f"{name}={getattr(self, name)!r}: choose one of {allowed}")
         check_fields(self, counts=("hidden", "embed_dim", "actor_hidden", "n_quantiles",
                                    "n_target_quantiles", "n_risk_quantiles", "batch_size",
-                                   "num_penalty_actions", "grid_size", "penalty_chunks"),
+                                   "num_penalty_actions", "grid_size", "penalty_chunks",
+                                   "penalty_batch_blocks"),
                      positive=("critic_lr", "actor_lr", "lagrange_lr", "alpha_lr", "gap_scale",
                                "kappa", "alpha"),
                      unit=("gamma",), rates=("target_update_rate",))
@@ -211,25 +220,57 @@ def penalty_fraction(config: MQNCQRConfig, key, pred: Fractions, lead: tuple) ->
     return Fractions(tau, jnp.ones_like(tau), full=False), 0
 
 
+PENALTY_MIN_ROWS = 512  # (state, action) rows per block of the by-fraction penalty
+
+
+def penalty_blocks(batch: int, actions: int, most: int, min_rows: int | None = None) -> int:
+    """Blocks of the batch for the by-fraction penalty: the largest divisor of `batch` not
+    above `most` that leaves at least `min_rows` (state, action) rows per block (smaller
+    matmuls lose more to overhead than they gain in cache), and at least one block."""
+    min_rows = PENALTY_MIN_ROWS if min_rows is None else min_rows
+    for blocks in range(min(most, batch), 0, -1):
+        if batch % blocks == 0 and (batch // blocks) * actions >= min_rows:
+            return blocks
+    return 1
+
+
 def penalty_values(config: MQNCQRConfig, critic: Critic, params, obs, ood_action,
                    fractions: Fractions, index):
     """Z_k(s, a_m, tau_c) of every sampled action. obs [B, S], ood_action [B, M, A] -> [E, B, M].
 
     The penalty is where the update's activations are largest ([E, B, M, N, H] under
-    `count`). `penalty_chunks` > 1 evaluates the M actions in that many chunks, each
-    recomputed in the backward pass instead of stored: the same values and gradients with a
-    fraction of the memory, for one more forward pass of the penalty.
+    `count`). An index of a full set is read one fraction at a time when
+    `penalty_by_fraction` is on (:meth:`Critic.read_index`). Otherwise `penalty_chunks` > 1
+    evaluates the M actions in that many chunks, each recomputed in the backward pass
+    instead of stored: the same values and gradients with a fraction of the memory, for one
+    more forward pass of the penalty.
     """
+    batch, m = ood_action.shape[:2]
+    if config.penalty_by_fraction and config.critic == "mqn":
+        tau = fractions.tau
+        if not fractions.full:  # `width`: tau_c through the grid between the anchor and it
+            tau, index = critic.grid_union(tau)
+            index = index[..., 0]
+        blocks = penalty_blocks(batch, m, config.penalty_batch_blocks)
+        split = lambda x: x.reshape((blocks, x.shape[0] // blocks) + x.shape[1:])  # noqa: E731
+        if tau.shape[0] == 1:  # one set shared by every state: no need to split it
+            values = jax.lax.map(lambda xs: critic.read_index(
+                params, xs[0][:, None, :], xs[1], tau, index), (split(obs), split(ood_action)))
+        else:
+            values = jax.lax.map(lambda xs: critic.read_index(
+                params, xs[0][:, None, :], xs[1], xs[2], index),
+                (split(obs), split(ood_action), split(tau)))  # [blocks, E, B/blocks, M]
+        return jnp.moveaxis(values, 0, 1).reshape(values.shape[1], batch, m)
+
     def read(action):  # [B, m, A] -> [E, B, m]
         return critic.quantiles(params, obs[:, None, :], action, fractions)[..., index]
 
     chunks = config.penalty_chunks
-    m = ood_action.shape[1]
     if chunks <= 1 or m % chunks:
         return read(ood_action)
-    split = jnp.moveaxis(ood_action.reshape(obs.shape[0], chunks, m // chunks, -1), 1, 0)
+    split = jnp.moveaxis(ood_action.reshape(batch, chunks, m // chunks, -1), 1, 0)
     values = jax.lax.map(jax.checkpoint(read), split)  # [chunks, E, B, m / chunks]
-    return jnp.moveaxis(values, 0, 2).reshape(values.shape[1], obs.shape[0], m)
+    return jnp.moveaxis(values, 0, 2).reshape(values.shape[1], batch, m)
 
 
 def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):

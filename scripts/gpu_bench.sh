@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# The issue-6 GPU check in one short run, for a lent device machine (JAX with CUDA is already
+# installed there; nothing outside it can be reached, so the project is installed without
+# dependencies). Results go to $OUT (or ./gpu_bench when OUT is unset):
+#   bench_gpu.json       mqncqr bench: mqn-cqr-cql, its whole-set reference, -bf16, -fast,
+#                        mqn-cqr-paper, sac, and the 5-seed vmapped mqn-cqr-cql and -paper
+#   nvidia-smi.txt       the card
+# Projection for the target (1M updates of mqn-cqr-cql in under 30 minutes): 1e6 / updates/s.
+#
+#     bash scripts/gpu_bench.sh            # about 5 minutes on an H100, compile included
+set -euo pipefail
+out="${OUT:-gpu_bench}"
+mkdir -p "$out"
+nvidia-smi > "$out/nvidia-smi.txt" 2>&1 || true
+python -m pip install -q --no-deps --no-build-isolation -e . > "$out/install.log" 2>&1 \
+  || python -m pip install -q --no-deps -e . >> "$out/install.log" 2>&1
+python -c "import jax; print(jax.devices())" | tee "$out/devices.txt"
+mqncqr bench --repeats 10 --json "$out/bench_gpu.json" --cases \
+  mqn-cqr-cql mqn-cqr-cql-whole-set mqn-cqr-cql-bf16 mqn-cqr-cql-fast mqn-cqr-paper sac \
+  mqn-cqr-cql-5seeds mqn-cqr-paper-5seeds 2>&1 | tee "$out/bench_gpu.log"
