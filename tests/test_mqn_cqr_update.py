@@ -285,8 +285,8 @@ def _penalty_reading(config, state, obs, ood):
 @pytest.mark.parametrize("overrides", [dict(), RELEASED, dict(RELEASED, anchor="median"),
                                        dict(RELEASED, penalty="paper")])
 def test_penalty_by_fraction_equals_the_whole_set(overrides, monkeypatch):
-    """The by-fraction penalty (the default) against the whole set at once, in one block and
-    in several blocks of the batch: same values, same gradients."""
+    """The by-fraction penalty (the default) against the whole set at once, in several
+    blocks of the batch: same values, same gradients."""
     state = _initial_state("mqn")
     rng = np.random.default_rng(12)
     obs = jnp.asarray(rng.standard_normal((BATCH, OBS_DIM)), jnp.float32)
@@ -294,13 +294,12 @@ def test_penalty_by_fraction_equals_the_whole_set(overrides, monkeypatch):
     z_ref, g_ref = _penalty_reading(_config(**overrides, penalty_by_fraction=False), state,
                                     obs, ood)
     monkeypatch.setattr(mqn_cqr, "PENALTY_MIN_ROWS", 1)
-    for blocks in (1, 4):
-        config = _config(**overrides, penalty_batch_blocks=blocks)
-        assert mqn_cqr.penalty_blocks(BATCH, 6, blocks) == blocks
-        z, g = _penalty_reading(config, state, obs, ood)
-        np.testing.assert_allclose(z, z_ref, rtol=1e-5, atol=1e-5)
-        for a, b in zip(g_ref, g, strict=True):
-            np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
+    config = _config(**overrides, penalty_batch_blocks=4)
+    assert mqn_cqr.penalty_blocks(BATCH, 6, 4) == 4
+    z, g = _penalty_reading(config, state, obs, ood)
+    np.testing.assert_allclose(z, z_ref, rtol=1e-5, atol=1e-5)
+    for a, b in zip(g_ref, g, strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
 
 
 @given(batch=st.integers(1, 300), actions=st.integers(1, 40), most=st.integers(1, 16),

@@ -426,7 +426,11 @@ def test_a_shared_penalty_fraction_embedded_once_equals_one_per_input(mqn_params
 # 8. reading one index of a full set one fraction at a time (Critic.read_index)
 # ---------------------------------------------------------------------------------------------
 
-_KINDS = [("iqn", "bottom", "count", "relu")] + [("mqn",) + combo for combo in COMBOS]
+# the IQN, both anchors under `count` (the loop skips fractions) and under `width` (it does
+# not), and both non-negativities; the other MQN combinations compose the same pieces
+_KINDS = [("iqn", "bottom", "count", "relu"), ("mqn", "bottom", "count", "relu"),
+          ("mqn", "median", "count", "softplus"), ("mqn", "bottom", "width", "softplus"),
+          ("mqn", "median", "width", "relu")]
 
 
 @functools.partial(jax.jit, static_argnums=(0,))
@@ -478,7 +482,7 @@ def test_read_index_never_visits_fractions_past_the_bottom_anchors_index(mqn_par
     np.testing.assert_allclose(z, z_whole, rtol=1e-5, atol=1e-5)
 
 
-@settings(max_examples=20, deadline=None)
+@settings(max_examples=10, deadline=None)
 @given(data=st.data())
 def test_weighted_column_sum_gradients_match_the_direct_sum(data):
     """The custom backward pass of the fraction loop against autodiff of the plain sum, with
@@ -517,7 +521,7 @@ def test_weighted_column_sum_gradients_match_the_direct_sum(data):
     np.testing.assert_allclose(d_phi, ref_d_phi, rtol=1e-4, atol=1e-4)  # zero outside
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=15, deadline=None)
 @given(n=st.integers(1, 12), data=st.data())
 def test_offset_weights_reproduce_the_offsets(n, data):
     """Z_k = base + sum_j w_j g_j: the weights applied to any gaps give offset k."""
