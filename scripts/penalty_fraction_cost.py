@@ -1,0 +1,84 @@
+"""What one fraction of the by-fraction penalty costs, against its matmuls alone.
+
+One visited fraction of one batch block (`mqn-cqr-cql` sizes: 32 states x 30 actions, both
+critics, hidden 256) runs a forward in the loop, then a recomputed forward and its backward
+in the backward loop. This times both and the third layer's matmuls alone (forward, input
+gradient, weight gradient), so the share left to the elementwise work is visible.
+
+    python scripts/penalty_fraction_cost.py --json docs/results/penalty_fraction_cost.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+
+from mqncqr import bench
+from mqncqr.io import write_json_atomic
+from mqncqr.networks import Critic
+
+
+def _ms(fn, *args, repeats: int = 50) -> float:
+    jitted = jax.jit(fn)
+    jax.block_until_ready(jitted(*args))
+    start = time.perf_counter()
+    for _ in range(repeats):
+        out = jitted(*args)
+    jax.block_until_ready(out)
+    return (time.perf_counter() - start) / repeats * 1e3
+
+
+def measure(states: int = 32, actions: int = 30, hidden: int = 256) -> dict:
+    critic = Critic(kind="mqn", hidden=hidden, **bench.RELEASED_MQN)
+    module = critic.module
+    params = critic.init(jax.random.PRNGKey(0), bench.HOPPER["obs_dim"], bench.HOPPER["act_dim"])
+    psi = jax.random.uniform(jax.random.PRNGKey(1), (2, states, actions, hidden))  # [E, b, M, H]
+    phi = jax.random.uniform(jax.random.PRNGKey(2), (2, states, 1, hidden))  # [E, b, 1, H]
+    cotangent = jnp.ones((states, actions))
+
+    def fraction(p, s, f):  # one fraction's gap, as the loop evaluates it -> [b, M]
+        y = module.apply(p, s, f, method=lambda m, s, f: m.QuantileTrunk_0.mix(s, f))
+        return module.apply(p, y, method="column")
+
+    def backward(p, s, f):  # the backward loop's step: recomputed forward, then its VJP
+        return jax.vmap(lambda p, s, f: jax.vjp(fraction, p, s, f)[1](cotangent))(p, s, f)
+
+    def matmuls(p, s, f):  # the third layer's forward, input gradient and weight gradient
+        w = p["params"]["QuantileTrunk_0"]["Dense_2"]["kernel"]  # [E, H, H]
+        x = s * f
+        y = jnp.einsum("ebmh,ehk->ebmk", x, w)
+        return jnp.einsum("ebmk,ehk->ebmh", y, w), jnp.einsum("ebmh,ebmk->ehk", x, y)
+
+    forward_ms = _ms(jax.vmap(fraction), params, psi, phi)
+    backward_ms = _ms(backward, params, psi, phi)
+    three_ms = _ms(matmuls, params, psi, phi)
+    gemm_flop = 3 * 2 * 2 * states * actions * hidden**2
+    return {"rows_per_critic": states * actions, "hidden": hidden,
+            "forward_ms": forward_ms, "recomputed_forward_and_backward_ms": backward_ms,
+            "per_fraction_ms": forward_ms + backward_ms,
+            "three_matmuls_ms": three_ms, "matmul_gflops": gemm_flop / three_ms / 1e6,
+            "four_matmuls_ms": three_ms * 4 / 3,
+            "elementwise_share": 1 - (three_ms * 4 / 3) / (forward_ms + backward_ms),
+            "machine": bench.machine()}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", help="write the result here")
+    args = parser.parse_args()
+    result = measure()
+    print(f"one fraction of one block ({result['rows_per_critic']} rows per critic): "
+          f"forward {result['forward_ms']:.1f} ms + recomputed forward and backward "
+          f"{result['recomputed_forward_and_backward_ms']:.1f} ms = "
+          f"{result['per_fraction_ms']:.1f} ms; its 4 matmul passes alone "
+          f"{result['four_matmuls_ms']:.1f} ms ({result['matmul_gflops']:.0f} GFLOP/s); "
+          f"elementwise and the rest {result['elementwise_share']:.0%}")
+    if args.json:
+        write_json_atomic(args.json, result)
+
+
+if __name__ == "__main__":
+    main()
