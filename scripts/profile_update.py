@@ -35,6 +35,8 @@ from mqncqr.losses import cql_gap, quantile_huber_loss
 from mqncqr.networks import TanhGaussianActor, tanh_gaussian_sample
 from mqncqr.risk import RiskMeasure, estimate_risk
 
+WHOLE_SET = "cql penalty incl. data term, whole set (forward + backward)"
+
 
 def _measure(fn, args, repeats):
     jitted = jax.jit(fn)
@@ -114,7 +116,7 @@ def profile(case_name: str, repeats: int) -> dict:
     loop_at = {}  # part name -> fractions the by-fraction loop visits there
     if config.penalty == "cql":
         whole_set = dataclasses.replace(config, penalty_by_fraction=False)
-        parts["cql penalty incl. data term, whole set (forward + backward)"] = (
+        parts[WHOLE_SET] = (
             penalty_pass(whole_set, index), (state.critic_params, batch))
         if config.penalty_by_fraction and config.critic == "mqn":
             n = config.n_quantiles
@@ -125,11 +127,10 @@ def profile(case_name: str, repeats: int) -> dict:
                 loop_at[name] = k + 1 if config.gap_weight == "count" else config.grid_size
     parts["actor risk (forward + backward)"] = (actor_pass, (state.actor_params, batch))
     results = {name: _measure(fn, args, repeats) for name, (fn, args) in parts.items()}
-    whole_name = "cql penalty incl. data term, whole set (forward + backward)"
     for name, visited in loop_at.items():  # XLA counted the loop bodies once
         n_set = config.n_quantiles if config.gap_weight == "count" else config.grid_size
         column = bench.penalty_column_flops(config) / 1e9
-        results[name]["gflop"] = results[whole_name]["gflop"] + column * (4 * visited
+        results[name]["gflop"] = results[WHOLE_SET]["gflop"] + column * (4 * visited
                                                                           - 3 * n_set)
         results[name]["gflops_per_s"] = results[name]["gflop"] / results[name]["seconds"]
         results[name]["fractions_visited"] = visited

@@ -442,8 +442,9 @@ def _read_both_ways(kind, params, obs, act, tau, index):
     by_fraction = lambda p: critic.read_index(p, obs, act, tau, index)  # noqa: E731
     out = []
     for read in (whole, by_fraction):
-        value, grads = jax.value_and_grad(lambda p, read=read: jnp.sum(jnp.sin(read(p))))(params)
-        out.append((read(params), grads))
+        loss = lambda p, read=read: (jnp.sum(jnp.sin(read(p))), read(p))  # noqa: E731
+        (_, z), grads = jax.value_and_grad(loss, has_aux=True)(params)
+        out.append((z, grads))
     return out
 
 

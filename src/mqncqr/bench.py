@@ -161,7 +161,7 @@ def bench_case(name: str, case: Case, scan_steps: int | None = None, repeats: in
     if getattr(config, "penalty_chunks", 1) > 1 or getattr(config, "penalty_by_fraction", False):
         flops_config = dataclasses.replace(config, penalty_chunks=1, penalty_by_fraction=False)
     full_set = update_flops(algo, flops_config, one, head, jax.random.PRNGKey(0))
-    loop = by_fraction_flops(config) if hasattr(config, "penalty_by_fraction") else 0.0
+    loop = by_fraction_flops(config)
     flops = None if full_set is None or loop is None else full_set + loop
     chunk = make_train_chunk(algo, config, scan_steps, seeds)
     key = jax.random.split(jax.random.PRNGKey(1), case.seeds) if seeds else jax.random.PRNGKey(1)

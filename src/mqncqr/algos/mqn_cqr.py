@@ -253,13 +253,11 @@ def penalty_values(config: MQNCQRConfig, critic: Critic, params, obs, ood_action
             index = index[..., 0]
         blocks = penalty_blocks(batch, m, config.penalty_batch_blocks)
         split = lambda x: x.reshape((blocks, x.shape[0] // blocks) + x.shape[1:])  # noqa: E731
-        if tau.shape[0] == 1:  # one set shared by every state: no need to split it
-            values = jax.lax.map(lambda xs: critic.read_index(
-                params, xs[0][:, None, :], xs[1], tau, index), (split(obs), split(ood_action)))
-        else:
-            values = jax.lax.map(lambda xs: critic.read_index(
-                params, xs[0][:, None, :], xs[1], xs[2], index),
-                (split(obs), split(ood_action), split(tau)))  # [blocks, E, B/blocks, M]
+        shared = tau.shape[0] == 1  # one set for every state (tau_c's grid): embedded once
+        blocked = (split(obs), split(ood_action)) + (() if shared else (split(tau),))
+        values = jax.lax.map(lambda xs: critic.read_index(
+            params, xs[0][:, None, :], xs[1], tau if shared else xs[2], index),
+            blocked)  # [blocks, E, B/blocks, M]
         return jnp.moveaxis(values, 0, 1).reshape(values.shape[1], batch, m)
 
     def read(action):  # [B, m, A] -> [E, B, m]
