@@ -3,7 +3,9 @@
 One visited fraction of one batch block (`mqn-cqr-cql` sizes: 32 states x 30 actions, both
 critics, hidden 256) runs a forward in the loop, then a recomputed forward and its backward
 in the backward loop. This times both and the third layer's matmuls alone (forward, input
-gradient, weight gradient), so the share left to the elementwise work is visible.
+gradient, weight gradient), so the share left to the elementwise work is visible, and one
+[2, 7680, 256] x [256, 256] matmul (a whole batch's fraction) in fp32 and in bf16 with fp32
+accumulation (what `--matmul-dtype bfloat16` runs).
 
     python scripts/penalty_fraction_cost.py --json docs/results/penalty_fraction_cost.json
 """
@@ -56,12 +58,21 @@ def measure(states: int = 32, actions: int = 30, hidden: int = 256) -> dict:
     backward_ms = _ms(backward, params, psi, phi)
     three_ms = _ms(matmuls, params, psi, phi)
     gemm_flop = 3 * 2 * 2 * states * actions * hidden**2
+    x = jax.random.normal(jax.random.PRNGKey(3), (2, 7680, hidden))
+    w = jax.random.normal(jax.random.PRNGKey(4), (2, hidden, hidden))
+    one = lambda x, w: jnp.einsum("erh,ehk->erk", x, w,  # noqa: E731
+                                  preferred_element_type=jnp.float32)
+    fp32_ms = _ms(one, x, w)
+    bf16_ms = _ms(one, x.astype(jnp.bfloat16), w.astype(jnp.bfloat16))
+    big_flop = 2 * 2 * 7680 * hidden**2
     return {"rows_per_critic": states * actions, "hidden": hidden,
             "forward_ms": forward_ms, "recomputed_forward_and_backward_ms": backward_ms,
             "per_fraction_ms": forward_ms + backward_ms,
             "three_matmuls_ms": three_ms, "matmul_gflops": gemm_flop / three_ms / 1e6,
             "four_matmuls_ms": three_ms * 4 / 3,
             "elementwise_share": 1 - (three_ms * 4 / 3) / (forward_ms + backward_ms),
+            "matmul_fp32_gflops": big_flop / fp32_ms / 1e6,
+            "matmul_bf16_gflops": big_flop / bf16_ms / 1e6,
             "machine": bench.machine()}
 
 
@@ -76,6 +87,8 @@ def main():
           f"{result['per_fraction_ms']:.1f} ms; its 4 matmul passes alone "
           f"{result['four_matmuls_ms']:.1f} ms ({result['matmul_gflops']:.0f} GFLOP/s); "
           f"elementwise and the rest {result['elementwise_share']:.0%}")
+    print(f"[2, 7680, 256] x [256, 256] matmul: fp32 {result['matmul_fp32_gflops']:.0f} "
+          f"GFLOP/s, bf16 inputs with fp32 accumulation {result['matmul_bf16_gflops']:.0f}")
     if args.json:
         write_json_atomic(args.json, result)
 
