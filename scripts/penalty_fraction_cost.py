@@ -1,8 +1,8 @@
 """What one fraction of the by-fraction penalty costs, against its matmuls alone.
 
 One visited fraction of one batch block (`mqn-cqr-cql` sizes: 32 states x 30 actions, both
-critics, hidden 256) runs a forward in the loop, then a recomputed forward and its backward
-in the backward loop. This times both and the third layer's matmuls alone (forward, input
+critics, hidden 256, its fraction features included) runs a forward in the loop, then a
+recomputed forward and its backward in the backward loop. This times both and the third layer's matmuls alone (forward, input
 gradient, weight gradient), so the share left to the elementwise work is visible, and one
 [2, 7680, 256] x [256, 256] matmul (a whole batch's fraction) in fp32 and in bf16 with fp32
 accumulation (what `--matmul-dtype bfloat16` runs).
@@ -38,25 +38,26 @@ def measure(states: int = 32, actions: int = 30, hidden: int = 256) -> dict:
     module = critic.module
     params = critic.init(jax.random.PRNGKey(0), bench.HOPPER["obs_dim"], bench.HOPPER["act_dim"])
     psi = jax.random.uniform(jax.random.PRNGKey(1), (2, states, actions, hidden))  # [E, b, M, H]
-    phi = jax.random.uniform(jax.random.PRNGKey(2), (2, states, 1, hidden))  # [E, b, 1, H]
+    tau = jax.random.uniform(jax.random.PRNGKey(2), (2, states, 1))  # [E, b, 1]: tau_j
     cotangent = jnp.ones((states, actions))
 
-    def fraction(p, s, f):  # one fraction's gap, as the loop evaluates it -> [b, M]
-        y = module.apply(p, s, f, method=lambda m, s, f: m.QuantileTrunk_0.mix(s, f))
-        return module.apply(p, y, method="column")
+    def fraction(p, s, t):  # one fraction's gap, its features included, as the loop has it
+        return module.apply(p, s, t, method=lambda m, s, t: m.column(
+            m.QuantileTrunk_0.mix_at(s, t)))  # [b, M]
 
-    def backward(p, s, f):  # the backward loop's step: recomputed forward, then its VJP
-        return jax.vmap(lambda p, s, f: jax.vjp(fraction, p, s, f)[1](cotangent))(p, s, f)
+    def backward(p, s, t):  # the backward loop's step: recomputed forward, then its VJP
+        return jax.vmap(lambda p, s, t: jax.vjp(lambda p, s: fraction(p, s, t), p, s)[1](
+            cotangent))(p, s, t)
 
-    def matmuls(p, s, f):  # the third layer's forward, input gradient and weight gradient
+    def matmuls(p, s, t):  # the third layer's forward, input gradient and weight gradient
         w = p["params"]["QuantileTrunk_0"]["Dense_2"]["kernel"]  # [E, H, H]
-        x = s * f
+        x = s * t[..., None]
         y = jnp.einsum("ebmh,ehk->ebmk", x, w)
         return jnp.einsum("ebmk,ehk->ebmh", y, w), jnp.einsum("ebmh,ebmk->ehk", x, y)
 
-    forward_ms = _ms(jax.vmap(fraction), params, psi, phi)
-    backward_ms = _ms(backward, params, psi, phi)
-    three_ms = _ms(matmuls, params, psi, phi)
+    forward_ms = _ms(jax.vmap(fraction), params, psi, tau)
+    backward_ms = _ms(backward, params, psi, tau)
+    three_ms = _ms(matmuls, params, psi, tau)
     gemm_flop = 3 * 2 * 2 * states * actions * hidden**2
     x = jax.random.normal(jax.random.PRNGKey(3), (2, 7680, hidden))
     w = jax.random.normal(jax.random.PRNGKey(4), (2, hidden, hidden))

@@ -497,29 +497,29 @@ def test_weighted_column_sum_gradients_match_the_direct_sum(data):
     weights[..., last + 1:] = 0
     weights[1, ..., first] = 0  # a zero inside the range for one input is still summed
     psi = rng.standard_normal((3, 2, 4)).astype(np.float32)
-    phi = rng.standard_normal((3, 1, n, 4)).astype(np.float32)
-    params = {"w": rng.standard_normal((4, 4)).astype(np.float32)}
-    mix = lambda p, s, f: (s * f) @ p["w"]  # noqa: E731
-    column = lambda p, y: jnp.sum(jnp.tanh(y) * y, -1)  # noqa: E731
+    tau = rng.uniform(0, 1, (3, 1, n)).astype(np.float32)
+    params = {"w": rng.standard_normal((4, 4)).astype(np.float32),
+              "v": rng.standard_normal(4).astype(np.float32)}
 
-    def direct(p, s, f):
-        return sum(weights[..., j] * column(p, mix(p, s, f[..., j, :]))
-                   for j in range(first, last + 1))
+    def column(p, s, t):  # features of the fraction t [...], as the critic's loop builds them
+        phi = jnp.cos(t[..., None] * p["v"])  # [..., 4]
+        y = (s * phi) @ p["w"]
+        return jnp.sum(jnp.tanh(y) * y, -1)
 
-    poisoned = phi.copy()
-    poisoned[..., :first, :] = np.nan
-    poisoned[..., last + 1:, :] = np.nan
+    def direct(p, s, t):
+        return sum(weights[..., j] * column(p, s, t[..., j]) for j in range(first, last + 1))
+
+    poisoned = tau.copy()
+    poisoned[..., :first] = np.nan
+    poisoned[..., last + 1:] = np.nan
     cot = rng.standard_normal((3, 2)).astype(np.float32)
-    loss = lambda fn, f: lambda p, s, f=f: jnp.sum(cot * fn(p, s, f))  # noqa: E731
-    looped = lambda p, s, f: weighted_column_sum(mix, column, p, s, f, weights)  # noqa: E731
+    loss = lambda fn, t: lambda p, s, t=t: jnp.sum(cot * fn(p, s, t))  # noqa: E731
+    looped = lambda p, s, t: weighted_column_sum(column, p, s, t, weights)  # noqa: E731
     value, grads = jax.value_and_grad(loss(looped, poisoned), argnums=(0, 1))(params, psi)
-    ref_value, ref_grads = jax.value_and_grad(loss(direct, phi), argnums=(0, 1))(params, psi)
+    ref_value, ref_grads = jax.value_and_grad(loss(direct, tau), argnums=(0, 1))(params, psi)
     np.testing.assert_allclose(value, ref_value, rtol=1e-5, atol=1e-5)
     for a, b in zip(jax.tree.leaves(ref_grads), jax.tree.leaves(grads), strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4)
-    d_phi = jax.grad(lambda f: jnp.sum(cot * looped(params, psi, f)))(poisoned)
-    ref_d_phi = jax.grad(lambda f: jnp.sum(cot * direct(params, psi, f)))(phi)
-    np.testing.assert_allclose(d_phi, ref_d_phi, rtol=1e-4, atol=1e-4)  # zero outside
 
 
 @settings(max_examples=15, deadline=None)

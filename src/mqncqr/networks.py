@@ -72,6 +72,9 @@ class QuantileTrunk(nn.Module):
     def mix(self, psi, phi):  # psi, phi broadcastable [..., H] -> [..., H]: the big matmul
         return self.Dense_2(psi * phi)
 
+    def mix_at(self, psi, tau_j):  # psi [..., H], one fraction per input tau_j [...] -> [..., H]
+        return self.mix(psi, self.fraction_features(tau_j[..., None])[..., 0, :])
+
     def finish(self, y):  # [..., H] -> [...]
         return self.Dense_3(nn.relu(self.LayerNorm_2(y)))[..., 0]
 
@@ -274,6 +277,8 @@ class Critic:
         at a time (:func:`weighted_column_sum`): only the fractions between the first and the
         last with a non-zero weight are visited (under the bottom anchor, j <= index), and the
         largest live activations are one fraction's [..., H] instead of the set's [..., N, H].
+        Each visited fraction's features phi(tau_j) are computed inside the loop, so the
+        skipped ones are never embedded either.
         """
         module = self.module
         inputs = jnp.broadcast_shapes(obs.shape[:-1], act.shape[:-1])
@@ -281,15 +286,14 @@ class Critic:
         act = jnp.broadcast_to(act, inputs + act.shape[-1:])
         weights = jax.lax.stop_gradient(self.offset_weights(tau, index))  # [..., N]
 
+        def column_at(p, psi, tau_j):  # one fraction's column, its features included -> [...]
+            return module.apply(p, psi, tau_j, method=lambda m, s, t: m.column(
+                m.QuantileTrunk_0.mix_at(s, t)))
+
         def one(p):  # one ensemble member -> [...]
             psi = module.apply(p, obs, act, method=lambda m, o, a:
                                m.QuantileTrunk_0.state_action_features(o, a))  # [..., H]
-            phi = module.apply(p, tau, method=lambda m, t:
-                               m.QuantileTrunk_0.fraction_features(t))  # [..., N, H]
-            mix = lambda p, psi, phi_j: module.apply(  # noqa: E731
-                p, psi, phi_j, method=lambda m, s, f: m.QuantileTrunk_0.mix(s, f))
-            column = lambda p, y: module.apply(p, y, method="column")  # noqa: E731
-            total = weighted_column_sum(mix, column, p, psi, phi, weights)
+            total = weighted_column_sum(column_at, p, psi, tau, weights)
             if self.kind == "mqn":
                 total = total + module.apply(p, obs, act, method="base")[..., 0]
             return total
@@ -306,58 +310,55 @@ def _column_range(weights):
     return first, jnp.where(jnp.any(used), last, first - 1)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def weighted_column_sum(mix, column, params, psi, phi, weights):
-    """sum_j weights_j * column(params, mix(params, psi, phi_j)) over the fractions j that
-    carry weight.
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def weighted_column_sum(column, params, psi, tau, weights):
+    """sum_j weights_j * column(params, psi, tau_j) over the fractions j that carry weight.
 
-    psi [..., H], phi [..., N, H], weights [..., N] (not differentiated) -> [...].
-    A `while_loop` visits only the used range of j, so skipped fractions cost nothing. The
-    backward pass recomputes each visited fraction's forward: one more forward pass (4
-    column passes per fraction instead of 3), but every tensor stays the size of one
-    fraction. (Keeping the matmul outputs for the backward pass instead was 1.6x slower
-    here: the loop then carries, and copies, the buffer that holds them.)
+    psi [..., H], tau [..., N] and weights [..., N] (neither differentiated) -> [...].
+    A `while_loop` visits only the used range of j, so skipped fractions cost nothing, not
+    even their fraction features. The backward pass recomputes each visited fraction's
+    forward: one more forward pass (4 column matmul passes per fraction instead of 3), but
+    every tensor stays the size of one fraction and nothing of size N is carried. (Keeping
+    the matmul outputs for the backward pass instead was 1.6x slower here: the loop then
+    carries, and copies, the buffer that holds them.)
     """
-    return _column_sum_forward(mix, column, params, psi, phi, weights)
+    return _column_sum_forward(column, params, psi, tau, weights)
 
 
-def _column_sum_forward(mix, column, params, psi, phi, weights):
+def _column_sum_forward(column, params, psi, tau, weights):
     first, last = _column_range(weights)
     shape = jnp.broadcast_shapes(psi.shape[:-1], weights.shape[:-1])
 
     def body(state):
         j, total = state
-        y = mix(params, psi, jnp.take(phi, j, axis=-2))  # [..., H]
-        return j + 1, total + jnp.take(weights, j, axis=-1) * column(params, y)
+        value = column(params, psi, jnp.take(tau, j, axis=-1))  # [...]
+        return j + 1, total + jnp.take(weights, j, axis=-1) * value
 
     _, total = jax.lax.while_loop(lambda state: state[0] <= last, body,
                                   (first, jnp.zeros(shape, psi.dtype)))
     return total
 
 
-def _column_sum_fwd(mix, column, params, psi, phi, weights):
-    return (_column_sum_forward(mix, column, params, psi, phi, weights),
-            (params, psi, phi, weights))
+def _column_sum_fwd(column, params, psi, tau, weights):
+    return _column_sum_forward(column, params, psi, tau, weights), (params, psi, tau, weights)
 
 
-def _column_sum_bwd(mix, column, residuals, cotangent):
-    params, psi, phi, weights = residuals
+def _column_sum_bwd(column, residuals, cotangent):
+    params, psi, tau, weights = residuals
     first, last = _column_range(weights)
 
     def body(state):
-        j, d_params, d_psi, d_phi = state
+        j, d_params, d_psi = state
         w_j = jnp.take(weights, j, axis=-1)
-        phi_j = jnp.take(phi, j, axis=-2)
-        _, vjp = jax.vjp(lambda p, s, f: w_j * column(p, mix(p, s, f)), params, psi, phi_j)
-        g_params, g_psi, g_phi = vjp(cotangent)
-        d_phi = jax.lax.dynamic_update_index_in_dim(d_phi, g_phi, j, axis=phi.ndim - 2)
-        return j + 1, jax.tree.map(jnp.add, d_params, g_params), d_psi + g_psi, d_phi
+        tau_j = jnp.take(tau, j, axis=-1)
+        _, vjp = jax.vjp(lambda p, s: w_j * column(p, s, tau_j), params, psi)
+        g_params, g_psi = vjp(cotangent)
+        return j + 1, jax.tree.map(jnp.add, d_params, g_params), d_psi + g_psi
 
     zeros = lambda tree: jax.tree.map(jnp.zeros_like, tree)  # noqa: E731
-    _, d_params, d_psi, d_phi = jax.lax.while_loop(
-        lambda state: state[0] <= last, body,
-        (first, zeros(params), jnp.zeros_like(psi), jnp.zeros_like(phi)))
-    return d_params, d_psi, d_phi, jnp.zeros_like(weights)
+    _, d_params, d_psi = jax.lax.while_loop(
+        lambda state: state[0] <= last, body, (first, zeros(params), jnp.zeros_like(psi)))
+    return d_params, d_psi, jnp.zeros_like(tau), jnp.zeros_like(weights)
 
 
 weighted_column_sum.defvjp(_column_sum_fwd, _column_sum_bwd)
