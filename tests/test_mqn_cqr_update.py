@@ -12,6 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from mqncqr import networks
 from mqncqr.algos import mqn_cqr
 from mqncqr.algos.common import soft_update
 from mqncqr.algos.mqn_cqr import Batch, MQNCQRConfig
@@ -237,6 +238,28 @@ def test_bf16_matmuls_keep_one_update_close_to_fp32():
 
 
 @pytest.mark.parametrize("overrides", [dict(), RELEASED])
+def test_critic_read_in_blocks_of_the_batch_gives_the_same_update(overrides, monkeypatch):
+    """critic_batch_blocks (the prediction and the TD target read in blocks, recomputed in
+    the backward pass) against the whole batch at once: same losses, same step (to Adam's
+    sign-like first step, the parameters agree to a few learning rates only where a
+    gradient is ~0)."""
+    monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
+    batch, key = _batch(7), jax.random.PRNGKey(8)
+    state = _initial_state("mqn")
+    updates = [jax.jit(functools.partial(mqn_cqr.update, _config(**overrides,
+                                                                 critic_batch_blocks=b)))
+               for b in (1, 4)]
+    hlo = [u.lower(state, batch, key).compile().as_text() for u in updates]
+    assert "checkpoint" in hlo[1] and "checkpoint" not in hlo[0]  # the blocks did run
+    (s1, m1), (s4, m4) = [u(state, batch, key) for u in updates]
+    for name in ("critic_loss", "qr_loss", "cql_gap", "actor_loss", "target_mean"):
+        assert float(m4[name]) == pytest.approx(float(m1[name]), rel=1e-5, abs=1e-5), name
+    lr = _config().critic_lr
+    for a, b in zip(_leaves(s1.critic_params), _leaves(s4.critic_params), strict=True):
+        np.testing.assert_allclose(b, a, atol=3 * lr)
+
+
+@pytest.mark.parametrize("overrides", [dict(), RELEASED])
 def test_chunked_recomputed_penalty_equals_the_direct_one(overrides):
     """penalty_chunks evaluates the sampled actions in recomputed chunks: same values and
     same gradients as one evaluation of all of them."""
@@ -293,9 +316,9 @@ def test_penalty_by_fraction_equals_the_whole_set(overrides, monkeypatch):
     ood = jnp.asarray(rng.uniform(-1, 1, (BATCH, 6, ACT_DIM)), jnp.float32)
     z_ref, g_ref = _penalty_reading(_config(**overrides, penalty_by_fraction=False), state,
                                     obs, ood)
-    monkeypatch.setattr(mqn_cqr, "PENALTY_MIN_ROWS", 1)
+    monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
     config = _config(**overrides, penalty_batch_blocks=4)
-    assert mqn_cqr.penalty_blocks(BATCH, 6, 4) == 4
+    assert networks.block_count(BATCH, 6, 4) == 4
     z, g = _penalty_reading(config, state, obs, ood)
     np.testing.assert_allclose(z, z_ref, rtol=1e-5, atol=1e-5)
     for a, b in zip(g_ref, g, strict=True):
@@ -304,8 +327,8 @@ def test_penalty_by_fraction_equals_the_whole_set(overrides, monkeypatch):
 
 @given(batch=st.integers(1, 300), actions=st.integers(1, 40), most=st.integers(1, 16),
        min_rows=st.integers(1, 2000))
-def test_penalty_blocks_is_the_largest_allowed_divisor(batch, actions, most, min_rows):
-    blocks = mqn_cqr.penalty_blocks(batch, actions, most, min_rows)
+def test_block_count_is_the_largest_allowed_divisor(batch, actions, most, min_rows):
+    blocks = networks.block_count(batch, actions, most, min_rows)
     allowed = [d for d in range(1, min(most, batch) + 1)
                if batch % d == 0 and (batch // d) * actions >= min_rows]
     assert blocks == (max(allowed) if allowed else 1)

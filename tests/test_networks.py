@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from scipy.stats import norm
 
+from mqncqr import networks
 from mqncqr.diagnostics import crossing_ratio
 from mqncqr.fractions import Fractions, fixed_fractions, sample_fractions, scale_fractions
 from mqncqr.networks import (
@@ -540,3 +541,38 @@ def test_offset_weights_reproduce_the_offsets(n, data):
     if anchor == "bottom" and gap_weight == "count":  # closed form: 1/(10N) up to the index
         np.testing.assert_allclose(weights, np.where(np.arange(n) <= index, 1 / (10 * n), 0)
                                    * np.ones((3, 1)), rtol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# 9. the critic read in blocks of the batch (Critic.batch_blocks)
+# ---------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("kind", _KINDS)
+@pytest.mark.parametrize("shared", [False, True])
+def test_quantiles_in_blocks_equal_the_whole_batch(mqn_params, iqn_params, kind, shared,
+                                                   monkeypatch):
+    """Values and parameter gradients of a batch read in 4 blocks (recomputed in the backward
+    pass) against the whole batch: per-input sorted sets, and one set shared by every input
+    (a partial set under `width`, read through its grid)."""
+    monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
+    params = iqn_params if kind[0] == "iqn" else mqn_params
+    rng = np.random.default_rng(5)
+    obs = rng.standard_normal((8, OBS)).astype(np.float32)
+    act = rng.uniform(-1, 1, (8, ACT)).astype(np.float32)
+    count = kind[2] == "count"
+    tau = np.sort(rng.uniform(0.01, 0.99, (1 if shared else 8, 6)), axis=-1).astype(np.float32)
+    fractions = Fractions(jnp.asarray(tau), jnp.ones_like(jnp.asarray(tau)),
+                          full=count or not shared)
+    cot = rng.standard_normal((2, 8, 6)).astype(np.float32)
+    out = []
+    for blocks in (1, 4):
+        critic = _critic(kind=kind[0], anchor=kind[1], gap_weight=kind[2], nonneg=kind[3],
+                         batch_blocks=blocks)
+        read = lambda p, critic=critic: critic.quantiles(p, obs, act, fractions)  # noqa: E731
+        z, vjp = jax.vjp(read, params)
+        out.append((z, vjp(jnp.asarray(cot))[0]))
+    (z_whole, g_whole), (z_blocks, g_blocks) = out
+    assert z_blocks.shape == (2, 8, 6)
+    np.testing.assert_allclose(z_blocks, z_whole, rtol=1e-5, atol=1e-5)
+    for a, b in zip(jax.tree.leaves(g_whole), jax.tree.leaves(g_blocks), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))

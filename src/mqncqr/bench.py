@@ -57,12 +57,14 @@ CASES = {
                              scan_steps=4),
     # the documented faster configuration (SPEC 7's mqn-cqr-cql-fast): the project's default
     # MQN (median, width, softplus), whose penalty reads its single tau_c through a small grid
-    # of 8 cells instead of the full sorted set of 32 fractions
-    "mqn-cqr-cql-fast": Case("mqn-cqr", (("penalty", "cql"),)),
+    # of 8 cells instead of the full sorted set of 32 fractions, and the prediction and TD
+    # target read in 8 blocks of the batch (the same math; +12% here, docs/performance.md)
+    "mqn-cqr-cql-fast": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8))),
     "mqn-cqr-paper": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items())),
     "mqn-cqr-paper-default": Case("mqn-cqr", (("penalty", "paper"),)),
     # the same with bf16 matmuls (fp32 accumulation): does reduced precision pay here?
-    "mqn-cqr-cql-fast-bf16": Case("mqn-cqr", (("penalty", "cql"), ("matmul_dtype", "bfloat16"))),
+    "mqn-cqr-cql-fast-bf16": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8),
+                                              ("matmul_dtype", "bfloat16"))),
     "mqn-cqr-paper-bf16": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper",
                                                      matmul_dtype="bfloat16").items())),
     # SAC as `mqncqr collect` trains it: twin Q networks 2 x 256, no penalty
@@ -157,9 +159,12 @@ def bench_case(name: str, case: Case, scan_steps: int | None = None, repeats: in
     # a lax.map / scan / while body is counted once by the cost analysis, so chunked and
     # by-fraction penalties are counted on the equivalent full-set program (the chunks'
     # recomputation is not counted; the by-fraction loop's difference is added below)
+    # (so are the critic's blocks of the batch, counted as the whole batch at once: the
+    # prediction's forward recomputed in its backward pass is not counted either)
     flops_config = config
-    if getattr(config, "penalty_chunks", 1) > 1 or getattr(config, "penalty_by_fraction", False):
-        flops_config = dataclasses.replace(config, penalty_chunks=1, penalty_by_fraction=False)
+    if hasattr(config, "penalty_by_fraction"):
+        flops_config = dataclasses.replace(config, penalty_chunks=1, penalty_by_fraction=False,
+                                           critic_batch_blocks=1)
     full_set = update_flops(algo, flops_config, one, head, jax.random.PRNGKey(0))
     loop = by_fraction_flops(config)
     flops = None if full_set is None or loop is None else full_set + loop

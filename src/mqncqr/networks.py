@@ -173,6 +173,20 @@ class MQNCritic(nn.Module):
                                                  self.gap_scale)
 
 
+BLOCK_MIN_ROWS = 512  # rows per critic below which a block of the batch is not split further
+
+
+def block_count(batch: int, rows_per_item: int, most: int, min_rows: int | None = None) -> int:
+    """Blocks of a batch evaluated one after the other: the largest divisor of `batch` not
+    above `most` that leaves at least `min_rows` rows per block (smaller matmuls lose more to
+    overhead than they gain in cache), and at least one block."""
+    min_rows = BLOCK_MIN_ROWS if min_rows is None else min_rows
+    for blocks in range(min(most, batch), 0, -1):
+        if batch % blocks == 0 and (batch // blocks) * rows_per_item >= min_rows:
+            return blocks
+    return 1
+
+
 def _grid_union(tau, anchor_tau: float, grid_size: int):
     """Sorted union of query fractions with grid_size - 1 points between anchor and queries.
 
@@ -193,7 +207,8 @@ class Critic:
     """A critic module plus the rules for reading it; params may carry a leading ensemble axis.
 
     kind: `mqn` or `iqn`. `grid_size` is the number of quadrature cells used to read an MQN
-    with `width` weighting at fractions that do not cover (0, 1).
+    with `width` weighting at fractions that do not cover (0, 1). `batch_blocks` > 1 lets
+    :meth:`quantiles` evaluate the leading batch axis in up to that many blocks.
     """
 
     kind: str = "mqn"
@@ -205,6 +220,7 @@ class Critic:
     nonneg: str = "softplus"
     grid_size: int = 8
     matmul_dtype: str = "float32"
+    batch_blocks: int = 1
 
     @property
     def module(self) -> nn.Module:
@@ -239,20 +255,38 @@ class Critic:
         lead = jnp.broadcast_shapes(obs.shape[:-1], act.shape[:-1])
         obs = jnp.broadcast_to(obs, lead + obs.shape[-1:])
         act = jnp.broadcast_to(act, lead + act.shape[-1:])
+        if self.kind == "mqn" and not fractions.full and self.gap_weight == "count":
+            raise ValueError(
+                "an MQN with gap_weight='count' can only be read inside a full sorted set "
+                "of fractions on (0, 1); use gap_weight='width' to read partial sets"
+            )
+        blocks = 1
+        if self.batch_blocks > 1 and lead:
+            blocks = block_count(lead[0], math.prod(lead[1:]) * tau.shape[-1],
+                                 self.batch_blocks)
+        if blocks == 1:
+            return self._quantiles(params, obs, act, tau, fractions.full)
+        # Blocks of the batch, one after the other: each block's activations stay in cache,
+        # and under differentiation its forward is recomputed in the backward pass instead
+        # of stored (jax.checkpoint). The same numbers (docs/performance.md).
+        per_item = tau.ndim - 1 == len(lead) and tau.shape[0] == lead[0]
+        split = lambda x: x.reshape((blocks, x.shape[0] // blocks) + x.shape[1:])  # noqa: E731
+        block = jax.checkpoint(lambda xs: self._quantiles(
+            params, xs[0], xs[1], xs[2] if per_item else tau, fractions.full))
+        z = jax.lax.map(block, (split(obs), split(act)) + ((split(tau),) if per_item else ()))
+        z = jnp.moveaxis(z, 0, 1)  # [E, blocks, B / blocks, ..., K]
+        return z.reshape((z.shape[0], lead[0]) + z.shape[3:])
+
+    def _quantiles(self, params, obs, act, tau, full: bool):
+        """`quantiles` on one block: obs and act of the same lead shape."""
         gather = None
-        if self.kind == "mqn" and not fractions.full:
-            if self.gap_weight == "count":
-                raise ValueError(
-                    "an MQN with gap_weight='count' can only be read inside a full sorted set "
-                    "of fractions on (0, 1); use gap_weight='width' to read partial sets"
-                )
+        if self.kind == "mqn" and not full:  # `width`: through the grid between anchor and tau
             tau, gather = self.grid_union(tau)
         z = jax.vmap(self.evaluate_sorted, in_axes=(0, None, None, None))(params, obs, act, tau)
         if gather is not None:
             z = jnp.take_along_axis(z, jnp.broadcast_to(gather, z.shape[:-1] + gather.shape[-1:]),
                                     -1)
         return z
-
 
     def grid_union(self, tau):
         """Fractions tau [..., K] joined with the `grid_size` - 1 points between the anchor and

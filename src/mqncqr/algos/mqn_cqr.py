@@ -39,6 +39,7 @@ from mqncqr.networks import (
     NONNEGS,
     Critic,
     TanhGaussianActor,
+    block_count,
     tanh_gaussian_sample,
 )
 from mqncqr.risk import RiskMeasure, estimate_risk
@@ -125,8 +126,14 @@ class MQNCQRConfig:
     depends on (j <= index under the bottom anchor), in blocks of the batch: the same values
     and gradients as evaluating the whole set at once (off), faster and far smaller here."""
     penalty_batch_blocks: int = 8
-    """Most blocks of the batch for `penalty_by_fraction` (see `penalty_blocks`): small blocks
-    keep one fraction's activations in cache."""
+    """Most blocks of the batch for `penalty_by_fraction` (see `networks.block_count`): small
+    blocks keep one fraction's activations in cache."""
+    critic_batch_blocks: int = 1
+    """Most blocks of the batch for the critic's prediction and TD-target passes (1: off):
+    each block's activations stay in cache and, under differentiation, its forward is
+    recomputed in the backward pass instead of stored. Same math, half the memory; on a
+    2-core CPU 8 blocks gained 12% on `mqn-cqr-cql-fast` and 6% on `mqn-cqr-paper` but lost
+    8% on `mqn-cqr-cql` (docs/performance.md), so it is off by default."""
     penalty_chunks: int = 1
     """Evaluate the penalty's sampled actions in this many chunks, recomputed in the backward
     pass (must divide 3 x num_penalty_actions for `cql`): same math, far less memory."""
@@ -145,7 +152,7 @@ class MQNCQRConfig:
         check_fields(self, counts=("hidden", "embed_dim", "actor_hidden", "n_quantiles",
                                    "n_target_quantiles", "n_risk_quantiles", "batch_size",
                                    "num_penalty_actions", "grid_size", "penalty_chunks",
-                                   "penalty_batch_blocks"),
+                                   "penalty_batch_blocks", "critic_batch_blocks"),
                      positive=("critic_lr", "actor_lr", "lagrange_lr", "alpha_lr", "gap_scale",
                                "kappa", "alpha"),
                      unit=("gamma",), rates=("target_update_rate",))
@@ -220,20 +227,6 @@ def penalty_fraction(config: MQNCQRConfig, key, pred: Fractions, lead: tuple) ->
     return Fractions(tau, jnp.ones_like(tau), full=False), 0
 
 
-PENALTY_MIN_ROWS = 512  # (state, action) rows per block of the by-fraction penalty
-
-
-def penalty_blocks(batch: int, actions: int, most: int, min_rows: int | None = None) -> int:
-    """Blocks of the batch for the by-fraction penalty: the largest divisor of `batch` not
-    above `most` that leaves at least `min_rows` (state, action) rows per block (smaller
-    matmuls lose more to overhead than they gain in cache), and at least one block."""
-    min_rows = PENALTY_MIN_ROWS if min_rows is None else min_rows
-    for blocks in range(min(most, batch), 0, -1):
-        if batch % blocks == 0 and (batch // blocks) * actions >= min_rows:
-            return blocks
-    return 1
-
-
 def penalty_values(config: MQNCQRConfig, critic: Critic, params, obs, ood_action,
                    fractions: Fractions, index):
     """Z_k(s, a_m, tau_c) of every sampled action. obs [B, S], ood_action [B, M, A] -> [E, B, M].
@@ -251,7 +244,7 @@ def penalty_values(config: MQNCQRConfig, critic: Critic, params, obs, ood_action
         if not fractions.full:  # `width`: tau_c through the grid between the anchor and it
             tau, index = critic.grid_union(tau)
             index = index[..., 0]
-        blocks = penalty_blocks(batch, m, config.penalty_batch_blocks)
+        blocks = block_count(batch, m, config.penalty_batch_blocks)
         split = lambda x: x.reshape((blocks, x.shape[0] // blocks) + x.shape[1:])  # noqa: E731
         shared = tau.shape[0] == 1  # one set for every state (tau_c's grid): embedded once
         blocked = (split(obs), split(ood_action)) + (() if shared else (split(tau),))
@@ -282,12 +275,18 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
     alpha = jnp.exp(state.log_alpha) if config.learn_alpha else jnp.asarray(config.alpha)
 
     # ---- TD target (eq. 18): min over the twin target critics, per fraction ----
+    # (named scopes label each pass in profiles: scripts/trace_update.py; the prediction and
+    # the TD target read the critic in blocks of the batch, `critic_batch_blocks`)
+    in_blocks = dataclasses.replace(critic, batch_blocks=config.critic_batch_blocks)
     pred = sample_fractions(config.fraction_scheme, keys[0], batch_size, config.n_quantiles)
     targ = sample_fractions(config.fraction_scheme, keys[1], batch_size,
                             config.n_target_quantiles)
     policy = state.target_actor_params if config.target_policy else state.actor_params
-    next_action, next_logp = tanh_gaussian_sample(keys[2], *actor.apply(policy, batch.next_obs))
-    z_next = critic.quantiles(state.target_critic_params, batch.next_obs, next_action, targ)
+    with jax.named_scope("td_target"):
+        next_action, next_logp = tanh_gaussian_sample(keys[2],
+                                                      *actor.apply(policy, batch.next_obs))
+        z_next = in_blocks.quantiles(state.target_critic_params, batch.next_obs, next_action,
+                                     targ)
     z_next = jnp.min(z_next, axis=0)  # [B, N']
     not_done = (1.0 - batch.dones)[:, None]  # [B, 1]
     soft_bonus = alpha * next_logp[:, None] if config.backup_entropy else 0.0  # [B, 1]
@@ -307,14 +306,16 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
     ood_fractions, ood_index = penalty_fraction(config, keys[6], pred, ood_action.shape[:2])
 
     def critic_loss_fn(critic_params):
-        z = critic.quantiles(critic_params, batch.obs, batch.actions, pred)  # [E, B, N]
+        with jax.named_scope("prediction"):
+            z = in_blocks.quantiles(critic_params, batch.obs, batch.actions, pred)  # [E, B, N]
         qr = jax.vmap(lambda zk: quantile_huber_loss(
             zk, pred.tau, target, targ.weights, config.kappa))(z)  # [E]
         gaps = jnp.zeros(z.shape[0])
         penalty = jnp.asarray(0.0)
         if config.penalty != "none":
-            z_ood = penalty_values(config, critic, critic_params, batch.obs, ood_action,
-                                   ood_fractions, ood_index)  # [E, B, M']
+            with jax.named_scope("penalty"):
+                z_ood = penalty_values(config, critic, critic_params, batch.obs, ood_action,
+                                       ood_fractions, ood_index)  # [E, B, M']
             if config.penalty == "cql":
                 gaps = jax.vmap(cql_gap, in_axes=(0, None, 0))(z_ood, ood_logq, z)  # [E]
                 penalty = conservative_term(gaps, state.log_alpha_prime, config.min_z_weight,
@@ -341,9 +342,10 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
     # ---- actor (eq. 21): maximise the risk of Z minus the entropy cost ----
     def actor_loss_fn(actor_params):
         action, logp = tanh_gaussian_sample(keys[7], *actor.apply(actor_params, batch.obs))
-        value = estimate_risk(critic, critic_params, batch.obs, action, risk, keys[8],
-                              config.n_risk_quantiles, config.fraction_scheme,
-                              config.released_cvar_clip)  # [E, B]
+        with jax.named_scope("actor_risk"):
+            value = estimate_risk(critic, critic_params, batch.obs, action, risk, keys[8],
+                                  config.n_risk_quantiles, config.fraction_scheme,
+                                  config.released_cvar_clip)  # [E, B]
         value = jnp.min(value, axis=0)  # [B]
         return jnp.mean(alpha * logp - value), (logp, jnp.mean(value))
 
@@ -387,7 +389,8 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
     )
     if config.diagnostics_batch > 0:
         head = jax.tree.map(lambda x: x[: config.diagnostics_batch], batch)
-        metrics.update(critic_diagnostics(critic, critic_params, head, keys[9]))
+        with jax.named_scope("diagnostics"):
+            metrics.update(critic_diagnostics(critic, critic_params, head, keys[9]))
     return new_state, metrics
 
 

@@ -1,0 +1,152 @@
+"""Where the time of the *fused* update goes: a profiler trace of `mqncqr bench`'s program.
+
+`scripts/profile_update.py` compiles each pass on its own; inside the fused update XLA runs
+independent passes side by side on the cores, so the parts do not add up to the whole. This
+script traces the very program `mqncqr bench` times (K updates in one `lax.scan`) with
+`jax.profiler` and reads the trace back (`jax.profiler.ProfileData`):
+
+* the time of every executed XLA op, summed per pass of the update (the named scopes
+  `td_target`, `prediction`, `penalty`, `actor_risk`, `diagnostics` in `mqn_cqr.update`;
+  `other` is the rest: optimisers, sampling, losses) and per direction (forward, or
+  backward when the op comes from a transpose);
+* how many ops were in flight on average (summed op time / wall time): about 1 means the
+  ops ran one after the other. An op's time is its span on the thread that ran it; a
+  matmul fusion may use both cores inside that span, so this is not a core count;
+* the ops that took the most time, with the FLOP of the matmuls XLA fused into them
+  (counted once per op, not per loop iteration).
+
+    python scripts/trace_update.py --case mqn-cqr-paper --json docs/results/trace_mqn_cqr_paper.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import glob
+import math
+import re
+import tempfile
+import time
+
+import jax
+
+from mqncqr import bench
+from mqncqr.algos import get_algorithm
+from mqncqr.io import write_json_atomic
+from mqncqr.train import make_train_chunk
+
+PASSES = ("td_target", "prediction", "penalty", "actor_risk", "diagnostics")
+
+
+def _instructions(hlo: str) -> dict:
+    """op name -> (its HLO line, the body of the computation it calls or '')."""
+    bodies = {m.group(1): m.group(2) for m in
+              re.finditer(r"^%([\w.\-]+) [^\n]*\{\n(.*?)^\}", hlo, re.M | re.S)}
+    out = {}
+    for m in re.finditer(r"^\s*(?:ROOT )?%([\w.\-]+) = .*$", hlo, re.M):
+        calls = re.search(r"calls=%([\w.\-]+)", m.group(0))
+        out[m.group(1)] = (m.group(0), bodies.get(calls.group(1), "") if calls else "")
+    return out
+
+
+def _shapes(hlo: str) -> dict:
+    return {m.group(1): [int(d) for d in m.group(2).split(",") if d] for m in
+            re.finditer(r"^\s*(?:ROOT )?%([\w.\-]+) = f32\[([\d,]*)\]", hlo, re.M)}
+
+
+def _dot_flops(text: str, shapes: dict) -> float:
+    """2 x output size x contracted size of every f32 dot in `text`."""
+    flops = 0.0
+    for line in text.splitlines():
+        m = re.search(r"= f32\[([\d,]*)\]\S* dot\(%([\w.\-]+)", line)
+        contracting = re.search(r"lhs_contracting_dims=\{([\d,]*)\}", line)
+        if not m or not contracting:
+            continue
+        lhs = shapes.get(m.group(2), [])
+        k = math.prod(lhs[int(d)] for d in contracting.group(1).split(",") if d and lhs)
+        flops += 2 * math.prod(int(d) for d in m.group(1).split(",") if d) * k
+    return flops
+
+
+def _pass_of(op_name: str) -> tuple[str, str]:
+    scope = next((p for p in PASSES if re.search(rf"\b{p}\b", op_name)), "other")
+    return scope, "backward" if "transpose(" in op_name else "forward"
+
+
+def trace(case_name: str, calls: int = 3, top: int = 25) -> dict:
+    case = bench.CASES[case_name]
+    if case.seeds > 1:
+        raise ValueError(f"{case_name}: trace a single-seed case")
+    algo = get_algorithm(case.algo)
+    config = dataclasses.replace(algo.default_config(), **dict(case.overrides))
+    s, a = bench.HOPPER["obs_dim"], bench.HOPPER["act_dim"]
+    data = bench.random_data(100_000)
+    state = algo.init(config, s, a, jax.random.PRNGKey(0))
+    chunk = make_train_chunk(algo, config, case.scan_steps, None)
+    key = jax.random.PRNGKey(1)
+    hlo = chunk.lower(state, data, key).compile().as_text()
+    state, metrics = chunk(state, data, key)  # warm-up
+    jax.block_until_ready(metrics)
+    with tempfile.TemporaryDirectory() as folder:
+        with jax.profiler.trace(folder):
+            start = time.perf_counter()
+            for i in range(calls):
+                state, metrics = chunk(state, data, jax.random.fold_in(key, i))
+            jax.block_until_ready(metrics)
+            wall = time.perf_counter() - start
+        path = glob.glob(f"{folder}/**/*.xplane.pb", recursive=True)[0]
+        profile = jax.profiler.ProfileData.from_file(path)
+        per_op = collections.Counter()
+        for plane in profile.planes:
+            for line in plane.lines:
+                if "XLAEigen" not in line.name and "PjRtCpuClient" not in line.name:
+                    continue  # XLA's worker threads only
+                for event in line.events:
+                    if not event.name.startswith(("ThunkExecutor", "end:", "Threadpool",
+                                                  "SlinkyThreadPool")):
+                        per_op[event.name] += event.duration_ns
+    updates = calls * case.scan_steps
+    instructions, shapes = _instructions(hlo), _shapes(hlo)
+    groups = collections.Counter()
+    ops = []
+    for name, ns in per_op.most_common():
+        line, body = instructions.get(name, ("", ""))
+        op_name = re.search(r'op_name="([^"]+)"', line)
+        op_name = re.sub(r"jit\([^)]*\)/", "", op_name.group(1)) if op_name else "?"
+        ms = ns / updates / 1e6
+        groups["/".join(_pass_of(op_name))] += ms
+        ops.append({"op": name, "ms_per_update": ms, "op_name": op_name,
+                    "fused_matmul_gflop_once": _dot_flops(body or line, shapes) / 1e9})
+    in_flight = sum(per_op.values()) / 1e9 / wall
+    return {"case": case_name, "config": dataclasses.asdict(config), "updates": updates,
+            "wall_ms_per_update": wall / updates * 1e3,
+            "op_ms_per_update": sum(groups.values()),
+            "ops_in_flight_on_average": in_flight,
+            "by_pass_ms_per_update": dict(sorted(groups.items(), key=lambda kv: -kv[1])),
+            "top_ops": ops[:top], "machine": bench.machine()}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--case", default="mqn-cqr-cql", choices=list(bench.CASES))
+    parser.add_argument("--calls", type=int, default=3, help="traced calls of the program")
+    parser.add_argument("--top", type=int, default=25, help="ops listed")
+    parser.add_argument("--json", help="write the trace summary here")
+    args = parser.parse_args()
+    result = trace(args.case, args.calls, args.top)
+    print(f"{args.case}: {result['wall_ms_per_update']:.0f} ms per update (wall), "
+          f"{result['op_ms_per_update']:.0f} ms of op time, "
+          f"{result['ops_in_flight_on_average']:.2f} ops in flight on average")
+    for group, ms in result["by_pass_ms_per_update"].items():
+        print(f"  {group:24s} {ms:7.1f} ms  {100 * ms / result['op_ms_per_update']:5.1f}%")
+    print("top ops (time per update; fused matmul GFLOP counted once per op):")
+    for op in result["top_ops"]:
+        gflop = f"{op['fused_matmul_gflop_once']:5.2f} GF" if op["fused_matmul_gflop_once"] else " " * 8
+        print(f"  {op['ms_per_update']:7.2f} ms {gflop} {op['op']:28s} {op['op_name'][:90]}")
+    if args.json:
+        write_json_atomic(args.json, result)
+
+
+if __name__ == "__main__":
+    main()

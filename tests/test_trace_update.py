@@ -1,0 +1,49 @@
+"""scripts/trace_update.py: the HLO reading behind its per-pass profile."""
+
+from __future__ import annotations
+
+import importlib.util
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from mqncqr.algos import mqn_cqr
+
+_PATH = pathlib.Path(__file__).resolve().parents[1] / "scripts" / "trace_update.py"
+_spec = importlib.util.spec_from_file_location("trace_update", _PATH)
+trace_update = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(trace_update)
+
+
+@pytest.mark.parametrize("m, k, n", [(8, 16, 4), (32, 3, 64)])
+def test_dot_flops_of_a_compiled_matmul_is_two_m_k_n(m, k, n):
+    x, w = jnp.ones((m, k)), jnp.ones((k, n))
+    hlo = jax.jit(lambda x, w: x @ w).lower(x, w).compile().as_text()
+    assert trace_update._dot_flops(hlo, trace_update._shapes(hlo)) == 2 * m * k * n
+
+
+@pytest.mark.parametrize("op_name, expected", [
+    ("while/body/closed_call/td_target/vmap(MQNCritic)/Dense_2/dot_general",
+     ("td_target", "forward")),
+    ("while/body/transpose(jvp(penalty))/while/body/mul", ("penalty", "backward")),
+    ("while/body/jvp(prediction)/vmap(MQNCritic)/add", ("prediction", "forward")),
+    ("while/body/adam/mul", ("other", "forward")),
+])
+def test_pass_of_reads_the_named_scope_and_the_direction(op_name, expected):
+    assert trace_update._pass_of(op_name) == expected
+
+
+def test_every_pass_of_the_update_carries_its_named_scope():
+    """The scopes the trace groups by are in the compiled update's op names."""
+    config = mqn_cqr.MQNCQRConfig(hidden=16, embed_dim=8, actor_hidden=16, n_quantiles=4,
+                                  n_target_quantiles=4, n_risk_quantiles=4, batch_size=8,
+                                  num_penalty_actions=2, diagnostics_batch=4)
+    state = mqn_cqr.init(config, 3, 2, jax.random.PRNGKey(0))
+    batch = mqn_cqr.Batch(jnp.ones((8, 3)), jnp.zeros((8, 2)), jnp.zeros(8), jnp.ones((8, 3)),
+                          jnp.zeros(8))
+    hlo = jax.jit(lambda s, b, k: mqn_cqr.update(config, s, b, k)).lower(
+        state, batch, jax.random.PRNGKey(1)).compile().as_text()
+    for scope in trace_update.PASSES:
+        assert f"{scope}/" in hlo or f"({scope})" in hlo, scope
