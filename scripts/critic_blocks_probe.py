@@ -72,8 +72,9 @@ def probe(batch: int = 256, n: int = 32, rounds: int = 3) -> dict:
                          "forward_ms": _best_ms(fn, (params, obs, act), rounds=rounds),
                          "forward_backward_ms": _best_ms(jax.grad(fn), (params, obs, act),
                                                          rounds=rounds)})
-            print(f"blocks {blocks:2d} recomputed {remat!s:5s}: forward {rows[-1]['forward_ms']:6.1f}"
-                  f" ms, forward + backward {rows[-1]['forward_backward_ms']:6.1f} ms", flush=True)
+            row = rows[-1]
+            print(f"blocks {blocks:2d} recomputed {remat!s:5s}: forward {row['forward_ms']:6.1f}"
+                  f" ms, forward + backward {row['forward_backward_ms']:6.1f} ms", flush=True)
     return {"batch": batch, "n_quantiles": n, "critic": "released MQN, twin, hidden 256",
             "rounds": rounds, "rows": rows, "machine": bench.machine()}
 

@@ -2,10 +2,10 @@
 
 One visited fraction of one batch block (`mqn-cqr-cql` sizes: 32 states x 30 actions, both
 critics, hidden 256, its fraction features included) runs a forward in the loop, then a
-recomputed forward and its backward in the backward loop. This times both and the third layer's matmuls alone (forward, input
-gradient, weight gradient), so the share left to the elementwise work is visible, and one
-[2, 7680, 256] x [256, 256] matmul (a whole batch's fraction) in fp32 and in bf16 with fp32
-accumulation (what `--matmul-dtype bfloat16` runs).
+recomputed forward and its backward in the backward loop. This times both and the third
+layer's matmuls alone (forward, input gradient, weight gradient), so the share left to the
+elementwise work is visible, and one [2, 7680, 256] x [256, 256] matmul (a whole batch's
+fraction) in fp32 and in bf16 with fp32 accumulation (what `--matmul-dtype bfloat16` runs).
 
     python scripts/penalty_fraction_cost.py --json docs/results/penalty_fraction_cost.json
 """

@@ -142,7 +142,8 @@ def main():
         print(f"  {group:24s} {ms:7.1f} ms  {100 * ms / result['op_ms_per_update']:5.1f}%")
     print("top ops (time per update; fused matmul GFLOP counted once per op):")
     for op in result["top_ops"]:
-        gflop = f"{op['fused_matmul_gflop_once']:5.2f} GF" if op["fused_matmul_gflop_once"] else " " * 8
+        once = op["fused_matmul_gflop_once"]
+        gflop = f"{once:5.2f} GF" if once else " " * 8
         print(f"  {op['ms_per_update']:7.2f} ms {gflop} {op['op']:28s} {op['op_name'][:90]}")
     if args.json:
         write_json_atomic(args.json, result)

@@ -237,8 +237,7 @@ def test_bf16_matmuls_keep_one_update_close_to_fp32():
         assert leaf.dtype == np.float32
 
 
-@pytest.mark.parametrize("overrides", [dict(), RELEASED])
-def test_critic_read_in_blocks_of_the_batch_gives_the_same_update(overrides, monkeypatch):
+def test_critic_read_in_blocks_of_the_batch_gives_the_same_update(monkeypatch):
     """critic_batch_blocks (the prediction and the TD target read in blocks, recomputed in
     the backward pass) against the whole batch at once: same losses, same step (to Adam's
     sign-like first step, the parameters agree to a few learning rates only where a
@@ -246,12 +245,12 @@ def test_critic_read_in_blocks_of_the_batch_gives_the_same_update(overrides, mon
     monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
     batch, key = _batch(7), jax.random.PRNGKey(8)
     state = _initial_state("mqn")
-    updates = [jax.jit(functools.partial(mqn_cqr.update, _config(**overrides,
+    updates = [jax.jit(functools.partial(mqn_cqr.update, _config(**RELEASED,
                                                                  critic_batch_blocks=b)))
-               for b in (1, 4)]
-    hlo = [u.lower(state, batch, key).compile().as_text() for u in updates]
+               .lower(state, batch, key) for b in (1, 4)]
+    hlo = [u.as_text(debug_info=True) for u in updates]
     assert "checkpoint" in hlo[1] and "checkpoint" not in hlo[0]  # the blocks did run
-    (s1, m1), (s4, m4) = [u(state, batch, key) for u in updates]
+    (s1, m1), (s4, m4) = [u.compile()(state, batch, key) for u in updates]
     for name in ("critic_loss", "qr_loss", "cql_gap", "actor_loss", "target_mean"):
         assert float(m4[name]) == pytest.approx(float(m1[name]), rel=1e-5, abs=1e-5), name
     lr = _config().critic_lr

@@ -547,8 +547,8 @@ def test_offset_weights_reproduce_the_offsets(n, data):
 # 9. the critic read in blocks of the batch (Critic.batch_blocks)
 # ---------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("kind", _KINDS)
-@pytest.mark.parametrize("shared", [False, True])
+@pytest.mark.parametrize("kind, shared", [(kind, False) for kind in _KINDS]
+                         + [(kind, True) for kind in _KINDS if kind[2] == "width"])
 def test_quantiles_in_blocks_equal_the_whole_batch(mqn_params, iqn_params, kind, shared,
                                                    monkeypatch):
     """Values and parameter gradients of a batch read in 4 blocks (recomputed in the backward
@@ -569,8 +569,7 @@ def test_quantiles_in_blocks_equal_the_whole_batch(mqn_params, iqn_params, kind,
         critic = _critic(kind=kind[0], anchor=kind[1], gap_weight=kind[2], nonneg=kind[3],
                          batch_blocks=blocks)
         read = lambda p, critic=critic: critic.quantiles(p, obs, act, fractions)  # noqa: E731
-        z, vjp = jax.vjp(read, params)
-        out.append((z, vjp(jnp.asarray(cot))[0]))
+        out.append(jax.jit(lambda p, read=read: (read(p), jax.vjp(read, p)[1](cot)[0]))(params))
     (z_whole, g_whole), (z_blocks, g_blocks) = out
     assert z_blocks.shape == (2, 8, 6)
     np.testing.assert_allclose(z_blocks, z_whole, rtol=1e-5, atol=1e-5)

@@ -40,10 +40,10 @@ def test_every_pass_of_the_update_carries_its_named_scope():
     config = mqn_cqr.MQNCQRConfig(hidden=16, embed_dim=8, actor_hidden=16, n_quantiles=4,
                                   n_target_quantiles=4, n_risk_quantiles=4, batch_size=8,
                                   num_penalty_actions=2, diagnostics_batch=4)
-    state = mqn_cqr.init(config, 3, 2, jax.random.PRNGKey(0))
+    state = jax.eval_shape(lambda k: mqn_cqr.init(config, 3, 2, k), jax.random.PRNGKey(0))
     batch = mqn_cqr.Batch(jnp.ones((8, 3)), jnp.zeros((8, 2)), jnp.zeros(8), jnp.ones((8, 3)),
                           jnp.zeros(8))
     hlo = jax.jit(lambda s, b, k: mqn_cqr.update(config, s, b, k)).lower(
-        state, batch, jax.random.PRNGKey(1)).compile().as_text()
+        state, batch, jax.random.PRNGKey(1)).as_text(debug_info=True)  # op names kept
     for scope in trace_update.PASSES:
         assert f"{scope}/" in hlo or f"({scope})" in hlo, scope
