@@ -13,7 +13,6 @@ backward (parameter gradients of an L1 stand-in for the quantile loss), best of 
 from __future__ import annotations
 
 import argparse
-import time
 
 import jax
 import jax.numpy as jnp
@@ -22,19 +21,6 @@ from mqncqr import bench
 from mqncqr.fractions import Fractions, sample_fractions
 from mqncqr.io import write_json_atomic
 from mqncqr.networks import Critic
-
-
-def _best_ms(fn, args, repeats: int = 8, rounds: int = 3) -> float:
-    compiled = jax.jit(fn).lower(*args).compile()
-    jax.block_until_ready(compiled(*args))
-    best = float("inf")
-    for _ in range(rounds):
-        start = time.perf_counter()
-        for _ in range(repeats):
-            out = compiled(*args)
-        jax.block_until_ready(out)
-        best = min(best, (time.perf_counter() - start) / repeats * 1e3)
-    return best
 
 
 def probe(batch: int = 256, n: int = 32, rounds: int = 3) -> dict:
@@ -69,9 +55,10 @@ def probe(batch: int = 256, n: int = 32, rounds: int = 3) -> dict:
         for remat in (False, True) if blocks > 1 else (False,):
             fn = loss(blocks, remat)
             rows.append({"blocks": blocks, "recomputed": remat,
-                         "forward_ms": _best_ms(fn, (params, obs, act), rounds=rounds),
-                         "forward_backward_ms": _best_ms(jax.grad(fn), (params, obs, act),
-                                                         rounds=rounds)})
+                         "forward_ms": bench.compiled_ms(fn, (params, obs, act),
+                                                         rounds=rounds),
+                         "forward_backward_ms": bench.compiled_ms(
+                             jax.grad(fn), (params, obs, act), rounds=rounds)})
             row = rows[-1]
             print(f"blocks {blocks:2d} recomputed {remat!s:5s}: forward {row['forward_ms']:6.1f}"
                   f" ms, forward + backward {row['forward_backward_ms']:6.1f} ms", flush=True)

@@ -13,7 +13,6 @@ fraction) in fp32 and in bf16 with fp32 accumulation (what `--matmul-dtype bfloa
 from __future__ import annotations
 
 import argparse
-import time
 
 import jax
 import jax.numpy as jnp
@@ -23,14 +22,8 @@ from mqncqr.io import write_json_atomic
 from mqncqr.networks import Critic
 
 
-def _ms(fn, *args, repeats: int = 50) -> float:
-    jitted = jax.jit(fn)
-    jax.block_until_ready(jitted(*args))
-    start = time.perf_counter()
-    for _ in range(repeats):
-        out = jitted(*args)
-    jax.block_until_ready(out)
-    return (time.perf_counter() - start) / repeats * 1e3
+def _ms(fn, *args) -> float:
+    return bench.compiled_ms(fn, args, repeats=50)
 
 
 def measure(states: int = 32, actions: int = 30, hidden: int = 256) -> dict:

@@ -70,3 +70,16 @@ def test_by_fraction_flops_matches_the_third_layer_of_the_full_set_program():
     width = dataclasses.replace(on, anchor="median", gap_weight="width", grid_size=8)
     assert bench.by_fraction_flops(width) == column * (4 * 8 - 3 * 8)
     assert bench.by_fraction_flops(dataclasses.replace(on, anchor="median")) is None
+
+
+def test_compiled_ms_runs_one_warm_up_then_repeats_times_rounds_calls():
+    calls = []
+
+    def fn(x):
+        jax.debug.callback(lambda: calls.append(1))
+        return x + 1
+
+    ms = bench.compiled_ms(fn, (jnp.ones(3),), repeats=3, rounds=2)
+    jax.effects_barrier()
+    assert len(calls) == 1 + 3 * 2
+    assert ms > 0

@@ -92,6 +92,21 @@ def matmul_ceiling(size: int = 2048, repeats: int = 5) -> float:
     return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
 
 
+def compiled_ms(fn, args, repeats: int = 8, rounds: int = 1) -> float:
+    """Milliseconds per call of jit(fn) on args after a warm-up call: the mean over `repeats`
+    calls, the best of `rounds` such means (for the probe scripts)."""
+    compiled = jax.jit(fn).lower(*args).compile()
+    jax.block_until_ready(compiled(*args))
+    best = float("inf")
+    for _ in range(rounds):
+        start = time.perf_counter()
+        for _ in range(repeats):
+            out = compiled(*args)
+        jax.block_until_ready(out)
+        best = min(best, (time.perf_counter() - start) / repeats * 1e3)
+    return best
+
+
 def random_data(size: int, s: int = HOPPER["obs_dim"], a: int = HOPPER["act_dim"]) -> Batch:
     """Random transitions on the device, hopper-sized by default (speed does not depend on
     their values)."""
