@@ -1,11 +1,12 @@
-"""Interleaved A/B of one config field on a `mqncqr bench` case.
+"""Paired A/B of one config field on a `mqncqr bench` case.
 
-This VM's timings move by 10-30% between runs, so a single bench run cannot tell a 10%
-change. This runs the case with each value of the field in turn, `rounds` times over
-(value A, value B, value A, ...), and reports every run and the mean per value.
+This VM's timings move by 10-30% between runs, so two bench runs cannot tell a 10% change.
+This compiles the case once per value of the field, then alternates their calls (value A,
+value B, value A, ...) on the same data and keys (`bench.paired_ms`), so that the machine's
+slow and fast moments fall on every value alike, and reports the median call of each.
 
     python scripts/bench_ab.py --case mqn-cqr-paper --field critic_batch_blocks --values 1 8 \\
-        --rounds 3 --json docs/results/ab_critic_batch_blocks_mqn_cqr_paper.json
+        --calls 8 --json docs/results/ab_critic_batch_blocks_mqn_cqr_paper.json
 """
 
 from __future__ import annotations
@@ -14,30 +15,42 @@ import argparse
 import dataclasses
 import json
 
+import jax
+
 from mqncqr import bench
 from mqncqr.io import write_json_atomic
+from mqncqr.train import make_train_chunk
 
 
 def _parse(value: str):
     return json.loads(value) if value.lower() not in ("true", "false") else value == "true"
 
 
-def run(case_name: str, field: str, values: list, rounds: int, repeats: int) -> dict:
+def program(case: bench.Case):
+    """A single-seed case's compiled block of updates and its arguments, as `mqncqr bench`
+    runs it: (compiled, args, updates per call)."""
+    algo, config, state, data = bench.setup(case)
+    args = (state, data, jax.random.PRNGKey(1))
+    chunk = make_train_chunk(algo, config, case.scan_steps, None)
+    return chunk.lower(*args).compile(), args, case.scan_steps
+
+
+def run(case_name: str, field: str, values: list, calls: int) -> dict:
     case = bench.CASES[case_name]
-    runs = {str(v): [] for v in values}
-    for _ in range(rounds):
-        for value in values:
-            variant = dataclasses.replace(case, overrides=case.overrides + ((field, value),))
-            out = bench.bench_case(case_name, variant, repeats=repeats)
-            runs[str(value)].append({"updates_per_s": out["updates_per_s"],
-                                     "peak_memory_mb": out["peak_memory_mb"]})
-            print(f"{case_name} {field}={value}: {out['updates_per_s']:.3f} updates/s, "
-                  f"peak {out['peak_memory_mb']:.0f} MB", flush=True)
-    means = {v: sum(r["updates_per_s"] for r in rs) / len(rs) for v, rs in runs.items()}
-    print("mean updates/s:", {v: round(m, 3) for v, m in means.items()})
-    return {"case": case_name, "field": field, "values": values, "rounds": rounds,
-            "repeats": repeats, "runs": runs, "mean_updates_per_s": means,
-            "machine": bench.machine()}
+    if case.seeds > 1:
+        raise ValueError(f"{case_name}: compare on a single-seed case")
+    programs = {}
+    for value in values:
+        fn, args, steps = program(dataclasses.replace(
+            case, overrides=case.overrides + ((field, value),)))
+        programs[str(value)] = (fn, args)
+    timings = bench.paired_ms(programs, calls)
+    for value, timing in timings.items():
+        timing["updates_per_s"] = steps / timing["median_ms"] * 1e3
+        print(f"{case_name} {field}={value}: {timing['updates_per_s']:.3f} updates/s "
+              f"(median of {calls} calls)", flush=True)
+    return {"case": case_name, "field": field, "values": values, "calls": calls,
+            "timings": timings, "machine": bench.machine()}
 
 
 def main():
@@ -46,11 +59,10 @@ def main():
     parser.add_argument("--field", required=True, help="a field of the case's config")
     parser.add_argument("--values", required=True, nargs="+", type=_parse,
                         help="values to compare (JSON: 1, 8, \"bfloat16\", true)")
-    parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--repeats", type=int, default=3, help="timed calls per run")
-    parser.add_argument("--json", help="write the runs here")
+    parser.add_argument("--calls", type=int, default=8, help="timed calls per value")
+    parser.add_argument("--json", help="write the timings here")
     args = parser.parse_args()
-    result = run(args.case, args.field, args.values, args.rounds, args.repeats)
+    result = run(args.case, args.field, args.values, args.calls)
     if args.json:
         write_json_atomic(args.json, result)
 

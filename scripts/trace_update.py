@@ -32,7 +32,6 @@ import time
 import jax
 
 from mqncqr import bench
-from mqncqr.algos import get_algorithm
 from mqncqr.io import write_json_atomic
 from mqncqr.train import make_train_chunk
 
@@ -78,11 +77,7 @@ def trace(case_name: str, calls: int = 3, top: int = 25) -> dict:
     case = bench.CASES[case_name]
     if case.seeds > 1:
         raise ValueError(f"{case_name}: trace a single-seed case")
-    algo = get_algorithm(case.algo)
-    config = dataclasses.replace(algo.default_config(), **dict(case.overrides))
-    s, a = bench.HOPPER["obs_dim"], bench.HOPPER["act_dim"]
-    data = bench.random_data(100_000)
-    state = algo.init(config, s, a, jax.random.PRNGKey(0))
+    algo, config, state, data = bench.setup(case)
     chunk = make_train_chunk(algo, config, case.scan_steps, None)
     key = jax.random.PRNGKey(1)
     hlo = chunk.lower(state, data, key).compile().as_text()

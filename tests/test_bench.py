@@ -8,6 +8,7 @@ import types
 
 import jax
 import jax.numpy as jnp
+import pytest
 
 from mqncqr import bench
 
@@ -83,3 +84,33 @@ def test_compiled_ms_runs_one_warm_up_then_repeats_times_rounds_calls():
     jax.effects_barrier()
     assert len(calls) == 1 + 3 * 2
     assert ms > 0
+
+
+def test_paired_ms_alternates_the_programs_after_warming_each_up():
+    order = []
+
+    def program(label):
+        def fn(x):
+            jax.debug.callback(lambda: order.append(label))
+            return x + 1
+        return jax.jit(fn), (jnp.ones(3),)
+
+    timings = bench.paired_ms({"a": program("a"), "b": program("b")}, calls=3)
+    jax.effects_barrier()
+    assert order == ["a", "b"] + ["a", "b"] * 3  # one warm-up each, then alternation
+    for timing in timings.values():
+        assert len(timing["calls_ms"]) == 3
+        assert timing["median_ms"] == sorted(timing["calls_ms"])[1]
+
+
+def test_memory_bandwidth_counts_the_bytes_read_and_written(monkeypatch):
+    seen = {}
+
+    def fake_ms(fn, args, repeats, rounds):
+        seen["out"] = fn(*args)
+        return 2.0
+
+    monkeypatch.setattr(bench, "compiled_ms", fake_ms)
+    # 4 passes over 8 MB, each reading and writing 8 MB, in 2 ms
+    assert bench.memory_bandwidth(8, passes=4) == pytest.approx(4 * 2 * 8 * 2**20 / 1e9 / 2e-3)
+    assert float(seen["out"][0]) == pytest.approx(1.0001**4)  # the passes did run

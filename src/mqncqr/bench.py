@@ -38,33 +38,38 @@ class Case:
     algo: str
     overrides: tuple = ()  # (field, value) pairs on top of the algorithm's defaults
     seeds: int = 1  # > 1: vmapped over seeds in one program
-    scan_steps: int = 2  # updates per timed call (more for cheap updates)
+    # updates per timed call: enough that the call's fixed costs (dispatch, and the runtime
+    # faulting in its temporary buffers, ~70 000 pages for mqn-cqr-paper) are amortised as
+    # in training at K = 250 (scripts/bench_k_sweep.py: the paper case gains 18-24% from K = 2
+    # to 16 and is flat from 8)
+    scan_steps: int = 16
 
 
 CASES = {
     # the released code's settings: hopper sizes, batch 256, N = N' = 32, hidden 256,
     # 30 penalty actions, twin critics, Lagrange on, released MQN (bottom, count, ReLU)
-    # (the penalty read one fraction at a time, the default; 4 updates per call because the
-    # loop's length is drawn every update)
+    # (the penalty read one fraction at a time, the default)
     "mqn-cqr-cql": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql").items()),
-                        scan_steps=4),
+                        scan_steps=8),
     # the same math evaluating the penalty's whole set of fractions at once (the reference)
     "mqn-cqr-cql-whole-set": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql",
                                                         penalty_by_fraction=False).items()),
-                                  scan_steps=4),
+                                  scan_steps=4),  # 3.7 s per update
     "mqn-cqr-cql-bf16": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql",
                                                    matmul_dtype="bfloat16").items()),
-                             scan_steps=4),
+                             scan_steps=8),
     # the documented faster configuration (SPEC 7's mqn-cqr-cql-fast): the project's default
     # MQN (median, width, softplus), whose penalty reads its single tau_c through a small grid
     # of 8 cells instead of the full sorted set of 32 fractions, and the prediction and TD
-    # target read in 8 blocks of the batch (the same math; +12% here, docs/performance.md)
-    "mqn-cqr-cql-fast": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8))),
+    # target read in 8 blocks of the batch (the same math in half the memory; +3% in a paired
+    # A/B, docs/performance.md)
+    "mqn-cqr-cql-fast": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8)),
+                             scan_steps=8),
     "mqn-cqr-paper": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items())),
     "mqn-cqr-paper-default": Case("mqn-cqr", (("penalty", "paper"),)),
     # the same with bf16 matmuls (fp32 accumulation): does reduced precision pay here?
     "mqn-cqr-cql-fast-bf16": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8),
-                                              ("matmul_dtype", "bfloat16"))),
+                                              ("matmul_dtype", "bfloat16")), scan_steps=8),
     "mqn-cqr-paper-bf16": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper",
                                                      matmul_dtype="bfloat16").items())),
     # SAC as `mqncqr collect` trains it: twin Q networks 2 x 256, no penalty
@@ -72,9 +77,9 @@ CASES = {
     "cql": Case("cql", scan_steps=20),
     # five seeds in one vmapped program (on a GPU, also try mqn-cqr-cql-5seeds)
     "mqn-cqr-paper-5seeds": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items()),
-                                 seeds=5, scan_steps=2),
+                                 seeds=5, scan_steps=4),
     "mqn-cqr-cql-5seeds": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql").items()),
-                               seeds=5),
+                               seeds=5, scan_steps=8),
 }
 # what `mqncqr bench` runs without --cases: everything that fits a 24 GiB, 2-core machine
 DEFAULT_CASES = tuple(n for n in CASES if n != "mqn-cqr-cql-5seeds")
@@ -92,6 +97,16 @@ def matmul_ceiling(size: int = 2048, repeats: int = 5) -> float:
     return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
 
 
+def memory_bandwidth(megabytes: float, passes: int = 32) -> float:
+    """GB/s read plus written by `passes` in-place passes of v * c over an fp32 array of
+    `megabytes` (the roofline for elementwise work): a few MB stay in cache, a few hundred go
+    to main memory. In a loop, so that the output is faulted in once, not on every pass."""
+    x = jnp.ones(int(megabytes * 2**20) // 4, jnp.float32)
+    sweep = lambda v: jax.lax.fori_loop(0, passes, lambda i, u: u * 1.0001, v)  # noqa: E731
+    ms = compiled_ms(sweep, (x,), repeats=3, rounds=3)
+    return 2 * x.nbytes * passes / 1e9 / (ms / 1e3)
+
+
 def compiled_ms(fn, args, repeats: int = 8, rounds: int = 1) -> float:
     """Milliseconds per call of jit(fn) on args after a warm-up call: the mean over `repeats`
     calls, the best of `rounds` such means (for the probe scripts)."""
@@ -105,6 +120,36 @@ def compiled_ms(fn, args, repeats: int = 8, rounds: int = 1) -> float:
         jax.block_until_ready(out)
         best = min(best, (time.perf_counter() - start) / repeats * 1e3)
     return best
+
+
+def _minor_page_faults() -> int:
+    try:
+        import resource
+    except ImportError:  # not on Windows
+        return 0
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
+def paired_ms(programs: dict, calls: int = 10) -> dict:
+    """Milliseconds per call of each compiled program, timed in alternation (A, B, A, B, ...)
+    so that the machine's slow and fast moments fall on every program alike: the median, every
+    call, and the minor page faults per call (fresh memory touched: the CPU runtime maps its
+    large buffers anew on every call). `programs` maps a label to (callable, args); each is
+    warmed up first."""
+    for fn, args in programs.values():
+        jax.block_until_ready(fn(*args))
+    times = {label: [] for label in programs}
+    faults = dict.fromkeys(programs, 0)
+    for _ in range(calls):
+        for label, (fn, args) in programs.items():
+            before = _minor_page_faults()
+            start = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times[label].append((time.perf_counter() - start) * 1e3)
+            faults[label] += _minor_page_faults() - before
+    return {label: {"median_ms": float(np.median(t)), "calls_ms": t,
+                    "minor_page_faults_per_call": faults[label] / calls}
+            for label, t in times.items()}
 
 
 def random_data(size: int, s: int = HOPPER["obs_dim"], a: int = HOPPER["act_dim"]) -> Batch:
@@ -156,19 +201,25 @@ def by_fraction_flops(config) -> float | None:
     return column * (4 * visited - 3 * n_set)
 
 
+def setup(case: Case, data_size: int = 100_000):
+    """A case's algorithm, config, initial state (vmapped over its seeds when it has several)
+    and random hopper-sized data on the device."""
+    algo = get_algorithm(case.algo)
+    config = dataclasses.replace(algo.default_config(), **dict(case.overrides))
+    s, a = HOPPER["obs_dim"], HOPPER["act_dim"]
+    keys = jax.random.split(jax.random.PRNGKey(0), case.seeds)
+    state = jax.vmap(lambda k: algo.init(config, s, a, k))(keys) if case.seeds > 1 else (
+        algo.init(config, s, a, keys[0]))
+    return algo, config, state, random_data(data_size)
+
+
 def bench_case(name: str, case: Case, scan_steps: int | None = None, repeats: int = 3,
                data_size: int = 100_000) -> dict:
     """updates/s after compilation, FLOP per update, peak memory; `scan_steps` overrides the
     case's own number of updates per timed call."""
     scan_steps = scan_steps or case.scan_steps
-    algo = get_algorithm(case.algo)
-    config = dataclasses.replace(algo.default_config(), **dict(case.overrides))
-    s, a = HOPPER["obs_dim"], HOPPER["act_dim"]
-    data = random_data(data_size)
+    algo, config, state, data = setup(case, data_size)
     seeds = case.seeds if case.seeds > 1 else None
-    keys = jax.random.split(jax.random.PRNGKey(0), case.seeds)
-    state = jax.vmap(lambda k: algo.init(config, s, a, k))(keys) if seeds else algo.init(
-        config, s, a, keys[0])
     head = jax.tree.map(lambda x: x[: config.batch_size], data)
     one = jax.tree.map(lambda x: x[0], state) if seeds else state
     # a lax.map / scan / while body is counted once by the cost analysis, so chunked and

@@ -205,6 +205,11 @@ def cmd_bench(argv: list[str]) -> int:
         raise CliError("--scan-steps and --repeats must be positive")
     ceiling = bench.matmul_ceiling()
     print(f"fp32 matmul ceiling: {ceiling:.1f} GFLOP/s")
+    # elementwise work is bound by memory traffic: in cache (4 MB) or main memory (256 MB)
+    bandwidth = {"in_cache_4mb": bench.memory_bandwidth(4),
+                 "main_memory_256mb": bench.memory_bandwidth(256)}
+    print(f"memory bandwidth (read + write): {bandwidth['in_cache_4mb']:.0f} GB/s in cache "
+          f"(4 MB), {bandwidth['main_memory_256mb']:.0f} GB/s from main memory (256 MB)")
     results = []
     for name in args.cases:
         row = bench.bench_case(name, bench.CASES[name], args.scan_steps, args.repeats)
@@ -218,7 +223,8 @@ def cmd_bench(argv: list[str]) -> int:
         print(f"{name:22s} {row['updates_per_s']:8.2f} updates/s{share}{memory}", flush=True)
         if args.json:  # written after every case: a long benchmark loses nothing
             write_json_atomic(args.json, {"machine": dict(bench.machine(),
-                                                          ceiling_gflops=ceiling),
+                                                          ceiling_gflops=ceiling,
+                                                          memory_gbps=bandwidth),
                                           "results": results})
     return 0
 

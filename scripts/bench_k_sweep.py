@@ -1,0 +1,76 @@
+"""Updates/s of a `mqncqr bench` case against K, the updates per compiled call.
+
+Every call of the compiled block pays fixed costs: the dispatch, and the CPU runtime's large
+temporary buffers, which it maps anew on every call and the kernel then faults in page by
+page (counted here as minor page faults per call). A block of K updates pays them once, so
+a small K understates what training at the trainer's K = 250 gets. The programs for every
+K are compiled first and timed in alternation (`bench.paired_ms`).
+
+    python scripts/bench_k_sweep.py --case mqn-cqr-paper --ks 1 2 4 8 16 \\
+        --json docs/results/k_sweep_mqn_cqr_paper.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import dataclasses
+import os
+import sys
+
+from bench_ab import program  # scripts/ is on sys.path when run as a script
+
+from mqncqr import bench
+from mqncqr.io import write_json_atomic
+
+
+def tune_malloc() -> dict:
+    """glibc only: serve requests up to 32 MB (the most it allows) from the heap and never
+    trim it, so that freed buffers stay mapped between calls. An experiment (see
+    scripts/malloc_ab.py and docs/performance.md): it made the page faults per call
+    deterministic but not the updates faster, so the library does not do it."""
+    if not sys.platform.startswith("linux"):
+        return {}
+    libc = ctypes.CDLL("libc.so.6")
+    done = {}
+    for name, param, value in (("mmap_threshold", -3, 32 * 2**20),  # M_MMAP_THRESHOLD
+                               ("trim_threshold", -1, 2**31 - 1)):  # M_TRIM_THRESHOLD
+        if libc.mallopt(ctypes.c_int(param), ctypes.c_int(value)) == 1:
+            done[name] = value
+    return done
+
+
+def run(case_name: str, ks: list[int], calls: int, tuned_malloc: bool) -> dict:
+    tuned = tune_malloc() if tuned_malloc else {}
+    case = bench.CASES[case_name]
+    programs = {}
+    for k in ks:
+        fn, args, _ = program(dataclasses.replace(case, scan_steps=k))
+        programs[str(k)] = (fn, args)
+    timings = bench.paired_ms(programs, calls)
+    for k, timing in timings.items():
+        timing["updates_per_s"] = int(k) / timing["median_ms"] * 1e3
+        print(f"{case_name} K={k}: {timing['updates_per_s']:.3f} updates/s, "
+              f"{timing['minor_page_faults_per_call']:.0f} minor page faults per call",
+              flush=True)
+    return {"case": case_name, "ks": ks, "calls": calls, "timings": timings,
+            "malloc_tuned": tuned, "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
+            "machine": bench.machine()}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--case", default="mqn-cqr-paper", choices=list(bench.CASES))
+    parser.add_argument("--ks", nargs="+", type=int, default=[1, 2, 4, 8, 16])
+    parser.add_argument("--calls", type=int, default=6, help="timed calls per K")
+    parser.add_argument("--tune-malloc", action="store_true",
+                        help="set glibc's mmap and trim thresholds first (tune_malloc)")
+    parser.add_argument("--json", help="write the timings here")
+    args = parser.parse_args()
+    result = run(args.case, args.ks, args.calls, args.tune_malloc)
+    if args.json:
+        write_json_atomic(args.json, result)
+
+
+if __name__ == "__main__":
+    main()
