@@ -15,8 +15,11 @@ from __future__ import annotations
 import argparse
 import ctypes
 import dataclasses
+import json
 import os
+import subprocess
 import sys
+import tempfile
 
 from bench_ab import program  # scripts/ is on sys.path when run as a script
 
@@ -56,6 +59,23 @@ def run(case_name: str, ks: list[int], calls: int, tuned_malloc: bool) -> dict:
     return {"case": case_name, "ks": ks, "calls": calls, "timings": timings,
             "malloc_tuned": tuned, "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
             "machine": bench.machine()}
+
+
+def in_fresh_process(case: str, k: int, calls: int, extra: tuple = (), env: dict | None = None,
+                     ) -> dict:
+    """This script at one K in a new Python process (`extra` arguments, `env` variables
+    added): {"updates_per_s", "minor_page_faults_per_call"}. For A/Bs of what holds for a
+    whole process (the allocator's settings, the library's code on sys.path)."""
+    with tempfile.TemporaryDirectory() as folder:
+        out = os.path.join(folder, "sweep.json")
+        command = [sys.executable, os.path.abspath(__file__), "--case", case, "--ks", str(k),
+                   "--calls", str(calls), "--json", out, *extra]
+        subprocess.run(command, check=True, env=dict(os.environ, **(env or {})),
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        with open(out) as f:
+            timing = json.load(f)["timings"][str(k)]
+    return {"updates_per_s": timing["updates_per_s"],
+            "minor_page_faults_per_call": timing["minor_page_faults_per_call"]}
 
 
 def main():

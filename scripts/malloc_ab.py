@@ -11,38 +11,19 @@ times each, and collects their updates/s and page faults.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import subprocess
-import sys
-import tempfile
 
 import numpy as np
+from bench_k_sweep import in_fresh_process  # scripts/ is on sys.path when run as a script
 
 from mqncqr import bench
 from mqncqr.io import write_json_atomic
-
-HERE = os.path.dirname(os.path.abspath(__file__))
-
-
-def one(case: str, k: int, calls: int, tuned: bool) -> dict:
-    with tempfile.TemporaryDirectory() as folder:
-        out = os.path.join(folder, "sweep.json")
-        command = [sys.executable, os.path.join(HERE, "bench_k_sweep.py"), "--case", case,
-                   "--ks", str(k), "--calls", str(calls), "--json", out]
-        subprocess.run(command + (["--tune-malloc"] if tuned else []), check=True,
-                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        with open(out) as f:
-            timing = json.load(f)["timings"][str(k)]
-    return {"updates_per_s": timing["updates_per_s"],
-            "minor_page_faults_per_call": timing["minor_page_faults_per_call"]}
 
 
 def run(case: str, k: int, calls: int, rounds: int) -> dict:
     runs = {"tuned": [], "glibc-defaults": []}
     for _ in range(rounds):
         for label in runs:
-            row = one(case, k, calls, label == "tuned")
+            row = in_fresh_process(case, k, calls, ("--tune-malloc",) if label == "tuned" else ())
             runs[label].append(row)
             print(f"{case} K={k} {label}: {row['updates_per_s']:.3f} updates/s, "
                   f"{row['minor_page_faults_per_call']:.0f} page faults per call", flush=True)

@@ -451,15 +451,18 @@ def _read_both_ways(kind, params, obs, act, tau, index):
 
 @pytest.mark.parametrize("kind", _KINDS)
 @settings(max_examples=6, deadline=None)
-@given(seed=SEEDS, index=st.integers(0, 7))
-def test_read_index_equals_the_whole_set_reading(mqn_params, iqn_params, kind, seed, index):
+@given(seed=SEEDS, index=st.integers(0, 7), shared=st.booleans())
+def test_read_index_equals_the_whole_set_reading(mqn_params, iqn_params, kind, seed, index,
+                                                 shared):
     """Same values and gradients, for every critic option and index; the sampled actions
-    share each state's fractions, as in the penalty ([B, 1, N] against [B, M, A])."""
+    share each state's fractions, as in the penalty ([B, 1, N] against [B, M, A]), or every
+    input shares one set ([1, 1, N], as tau_c's grid)."""
     params = iqn_params if kind[0] == "iqn" else mqn_params
     rng = np.random.default_rng(seed)
     obs = rng.standard_normal((4, 1, OBS)).astype(np.float32)
     act = rng.uniform(-1, 1, (4, 3, ACT)).astype(np.float32)
-    tau = np.sort(rng.uniform(0.01, 0.99, (4, 1, 8)), axis=-1).astype(np.float32)
+    tau = np.sort(rng.uniform(0.01, 0.99, (1 if shared else 4, 1, 8)), axis=-1).astype(
+        np.float32)
     (z_whole, g_whole), (z_cols, g_cols) = _read_both_ways(kind, params, obs, act, tau, index)
     assert z_cols.shape == (2, 4, 3)
     np.testing.assert_allclose(z_cols, z_whole, rtol=1e-5, atol=1e-5)
@@ -575,3 +578,4 @@ def test_quantiles_in_blocks_equal_the_whole_batch(mqn_params, iqn_params, kind,
     np.testing.assert_allclose(z_blocks, z_whole, rtol=1e-5, atol=1e-5)
     for a, b in zip(jax.tree.leaves(g_whole), jax.tree.leaves(g_blocks), strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
+
