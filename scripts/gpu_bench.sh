@@ -7,7 +7,7 @@
 #   nvidia-smi.txt       the card
 # Projection for the target (1M updates of mqn-cqr-cql in under 30 minutes): 1e6 / updates/s.
 #
-#     bash scripts/gpu_bench.sh            # about 5 minutes on an H100, compile included
+#     bash scripts/gpu_bench.sh            # about 5-8 minutes on an H100 (estimate), compile included
 set -euo pipefail
 out="${OUT:-gpu_bench}"
 mkdir -p "$out"
@@ -15,6 +15,8 @@ nvidia-smi > "$out/nvidia-smi.txt" 2>&1 || true
 python -m pip install -q --no-deps --no-build-isolation -e . > "$out/install.log" 2>&1 \
   || python -m pip install -q --no-deps -e . >> "$out/install.log" 2>&1
 python -c "import jax; print(jax.devices())" | tee "$out/devices.txt"
-mqncqr bench --repeats 10 --json "$out/bench_gpu.json" --cases \
+# 100 updates per timed call, as training's K = 250 would see them (at GPU speeds a call's
+# fixed costs weigh more than on the CPU, docs/performance.md "Fixed costs of a call")
+mqncqr bench --scan-steps 100 --repeats 5 --json "$out/bench_gpu.json" --cases \
   mqn-cqr-cql mqn-cqr-cql-whole-set mqn-cqr-cql-bf16 mqn-cqr-cql-fast mqn-cqr-paper sac \
   mqn-cqr-cql-5seeds mqn-cqr-paper-5seeds 2>&1 | tee "$out/bench_gpu.log"
