@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The issue-6 GPU check in one short run, for a lent device machine (JAX with CUDA is already
-# installed there; nothing outside it can be reached, so the project is installed without
-# dependencies). Results go to $OUT (or ./gpu_bench when OUT is unset):
+# installed there; nothing outside it can be reached, so the project runs from its source
+# tree). Results go to $OUT (or ./gpu_bench when OUT is unset):
 #   bench_gpu.json       mqncqr bench: mqn-cqr-cql, its whole-set reference, -bf16, -fast,
 #                        mqn-cqr-paper, sac, and the 5-seed vmapped mqn-cqr-cql and -paper
 #   nvidia-smi.txt       the card
@@ -12,11 +12,12 @@ set -euo pipefail
 out="${OUT:-gpu_bench}"
 mkdir -p "$out"
 nvidia-smi > "$out/nvidia-smi.txt" 2>&1 || true
-python -m pip install -q --no-deps --no-build-isolation -e . > "$out/install.log" 2>&1 \
-  || python -m pip install -q --no-deps -e . >> "$out/install.log" 2>&1
-python -c "import jax; print(jax.devices())" | tee "$out/devices.txt"
+# run from the source tree, not installed: building needs setuptools >= 77, which an offline
+# machine may not have (the dependencies, jax included, must already be there)
+export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
+python -c "import jax, mqncqr; print(jax.devices())" | tee "$out/devices.txt"
 # 100 updates per timed call, as training's K = 250 would see them (at GPU speeds a call's
 # fixed costs weigh more than on the CPU, docs/performance.md "Fixed costs of a call")
-mqncqr bench --scan-steps 100 --repeats 5 --json "$out/bench_gpu.json" --cases \
+python -m mqncqr bench --scan-steps 100 --repeats 5 --json "$out/bench_gpu.json" --cases \
   mqn-cqr-cql mqn-cqr-cql-whole-set mqn-cqr-cql-bf16 mqn-cqr-cql-fast mqn-cqr-paper sac \
   mqn-cqr-cql-5seeds mqn-cqr-paper-5seeds 2>&1 | tee "$out/bench_gpu.log"
