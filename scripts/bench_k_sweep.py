@@ -62,15 +62,17 @@ def run(case_name: str, ks: list[int], calls: int, tuned_malloc: bool) -> dict:
 
 
 def in_fresh_process(case: str, k: int, calls: int, extra: tuple = (), env: dict | None = None,
-                     ) -> dict:
-    """This script at one K in a new Python process (`extra` arguments, `env` variables
-    added): {"updates_per_s", "minor_page_faults_per_call"}. For A/Bs of what holds for a
-    whole process (the allocator's settings, the library's code on sys.path)."""
+                     base_env: dict | None = None) -> dict:
+    """This script at one K in a new Python process (`extra` arguments, `env` variables added
+    to `base_env`, by default this process's environment): {"updates_per_s",
+    "minor_page_faults_per_call"}. For A/Bs of what holds for a whole process (the
+    allocator's settings, XLA's flags, the library's code on sys.path)."""
     with tempfile.TemporaryDirectory() as folder:
         out = os.path.join(folder, "sweep.json")
         command = [sys.executable, os.path.abspath(__file__), "--case", case, "--ks", str(k),
                    "--calls", str(calls), "--json", out, *extra]
-        subprocess.run(command, check=True, env=dict(os.environ, **(env or {})),
+        environment = dict(os.environ if base_env is None else base_env, **(env or {}))
+        subprocess.run(command, check=True, env=environment,
                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         with open(out) as f:
             timing = json.load(f)["timings"][str(k)]

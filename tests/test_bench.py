@@ -114,3 +114,10 @@ def test_memory_bandwidth_counts_the_bytes_read_and_written(monkeypatch):
     # 4 passes over 8 MB, each reading and writing 8 MB, in 2 ms
     assert bench.memory_bandwidth(8, passes=4) == pytest.approx(4 * 2 * 8 * 2**20 / 1e9 / 2e-3)
     assert float(seen["out"][0]) == pytest.approx(1.0001**4)  # the passes did run
+
+
+def test_machine_records_the_xla_flags_a_run_was_made_with(monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_example=1")
+    assert bench.machine()["xla_flags"] == "--xla_cpu_example=1"
+    monkeypatch.delenv("XLA_FLAGS")
+    assert bench.machine()["xla_flags"] == ""

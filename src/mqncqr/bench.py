@@ -263,5 +263,5 @@ def bench_case(name: str, case: Case, scan_steps: int | None = None, repeats: in
 def machine() -> dict:
     return {"platform": platform.platform(), "processor": platform.processor(),
             "cpu_count": os.cpu_count(), "jax": jax.__version__,
-            "backend": jax.default_backend(),
+            "backend": jax.default_backend(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "devices": [str(d) for d in jax.devices()]}
