@@ -80,6 +80,23 @@ def in_fresh_process(case: str, k: int, calls: int, extra: tuple = (), env: dict
             "minor_page_faults_per_call": timing["minor_page_faults_per_call"]}
 
 
+def alternate_processes(case: str, k: int, calls: int, rounds: int, arms: dict) -> dict:
+    """Each arm in a fresh process (`in_fresh_process`), the arms in turn, `rounds` times:
+    {"runs": {label: [row, ...]}, "mean_updates_per_s": {label: mean}}. `arms` maps a label
+    to the keyword arguments of `in_fresh_process` (extra, env, base_env)."""
+    runs = {label: [] for label in arms}
+    for _ in range(rounds):
+        for label, kwargs in arms.items():
+            row = in_fresh_process(case, k, calls, **kwargs)
+            runs[label].append(row)
+            print(f"{case} K={k} {label}: {row['updates_per_s']:.3f} updates/s, "
+                  f"{row['minor_page_faults_per_call']:.0f} page faults per call", flush=True)
+    means = {label: sum(r["updates_per_s"] for r in rows) / len(rows)
+             for label, rows in runs.items()}
+    print("mean updates/s:", {label: round(m, 3) for label, m in means.items()})
+    return {"runs": runs, "mean_updates_per_s": means}
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--case", default="mqn-cqr-paper", choices=list(bench.CASES))

@@ -16,8 +16,7 @@ import os
 import subprocess
 import tempfile
 
-import numpy as np
-from bench_k_sweep import in_fresh_process  # scripts/ is on sys.path when run as a script
+from bench_k_sweep import alternate_processes  # scripts/ is on sys.path when run as a script
 
 from mqncqr import bench
 from mqncqr.io import write_json_atomic
@@ -34,27 +33,18 @@ def run(base: str, case: str, k: int | None, calls: int, rounds: int) -> dict:
     k = k or bench.CASES[case].scan_steps
     commit = _git("rev-parse", base)
     dirty = bool(_git("status", "--porcelain", "--untracked-files=no"))
-    runs = {"working tree": [], f"base {commit[:7]}": []}
     with tempfile.TemporaryDirectory() as folder:
         tree = os.path.join(folder, "base")
         _git("worktree", "add", "--detach", tree, commit)
         try:
-            sources = {"working tree": os.path.join(ROOT, "src"),
-                       f"base {commit[:7]}": os.path.join(tree, "src")}
-            for _ in range(rounds):
-                for label, src in sources.items():
-                    row = in_fresh_process(case, k, calls, env={"PYTHONPATH": src})
-                    runs[label].append(row)
-                    print(f"{case} K={k} {label}: {row['updates_per_s']:.3f} updates/s",
-                          flush=True)
+            arms = {"working tree": {"env": {"PYTHONPATH": os.path.join(ROOT, "src")}},
+                    f"base {commit[:7]}": {"env": {"PYTHONPATH": os.path.join(tree, "src")}}}
+            result = alternate_processes(case, k, calls, rounds, arms)
         finally:
             _git("worktree", "remove", "--force", tree)
-    means = {label: float(np.mean([r["updates_per_s"] for r in rows]))
-             for label, rows in runs.items()}
-    print("mean updates/s:", {label: round(m, 3) for label, m in means.items()})
     return {"case": case, "k": k, "calls": calls, "rounds": rounds, "base": commit,
-            "head": _git("rev-parse", "HEAD"), "working_tree_dirty": dirty, "runs": runs,
-            "mean_updates_per_s": means, "machine": bench.machine()}
+            "head": _git("rev-parse", "HEAD"), "working_tree_dirty": dirty, **result,
+            "machine": bench.machine()}
 
 
 def main():

@@ -11,8 +11,7 @@ from __future__ import annotations
 import argparse
 import os
 
-import numpy as np
-from bench_k_sweep import in_fresh_process  # scripts/ is on sys.path when run as a script
+from bench_k_sweep import alternate_processes  # scripts/ is on sys.path when run as a script
 
 from mqncqr import bench
 from mqncqr.io import write_json_atomic
@@ -20,19 +19,11 @@ from mqncqr.io import write_json_atomic
 
 def run(case: str, name: str, value: str, k: int | None, calls: int, rounds: int) -> dict:
     k = k or bench.CASES[case].scan_steps
-    arms = {"without": {}, f"{name}={value}": {name: value}}  # without: the variable unset
-    clean = {key: v for key, v in os.environ.items() if key != name}
-    runs = {label: [] for label in arms}
-    for _ in range(rounds):
-        for label, env in arms.items():
-            row = in_fresh_process(case, k, calls, env=env, base_env=clean)
-            runs[label].append(row)
-            print(f"{case} K={k} {label}: {row['updates_per_s']:.3f} updates/s", flush=True)
-    means = {label: float(np.mean([r["updates_per_s"] for r in rows]))
-             for label, rows in runs.items()}
-    print("mean updates/s:", {label: round(m, 3) for label, m in means.items()})
+    clean = {key: v for key, v in os.environ.items() if key != name}  # the variable unset
+    arms = {"without": {"base_env": clean},
+            f"{name}={value}": {"base_env": clean, "env": {name: value}}}
     return {"case": case, "k": k, "calls": calls, "rounds": rounds, "variable": name,
-            "value": value, "runs": runs, "mean_updates_per_s": means,
+            "value": value, **alternate_processes(case, k, calls, rounds, arms),
             "machine": bench.machine()}
 
 

@@ -12,26 +12,16 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
-from bench_k_sweep import in_fresh_process  # scripts/ is on sys.path when run as a script
+from bench_k_sweep import alternate_processes  # scripts/ is on sys.path when run as a script
 
 from mqncqr import bench
 from mqncqr.io import write_json_atomic
 
 
 def run(case: str, k: int, calls: int, rounds: int) -> dict:
-    runs = {"tuned": [], "glibc-defaults": []}
-    for _ in range(rounds):
-        for label in runs:
-            row = in_fresh_process(case, k, calls, ("--tune-malloc",) if label == "tuned" else ())
-            runs[label].append(row)
-            print(f"{case} K={k} {label}: {row['updates_per_s']:.3f} updates/s, "
-                  f"{row['minor_page_faults_per_call']:.0f} page faults per call", flush=True)
-    means = {label: float(np.mean([r["updates_per_s"] for r in rows]))
-             for label, rows in runs.items()}
-    print("mean updates/s:", {label: round(m, 3) for label, m in means.items()})
-    return {"case": case, "k": k, "calls": calls, "rounds": rounds, "runs": runs,
-            "mean_updates_per_s": means, "machine": bench.machine()}
+    arms = {"tuned": {"extra": ("--tune-malloc",)}, "glibc-defaults": {}}
+    return {"case": case, "k": k, "calls": calls, "rounds": rounds,
+            **alternate_processes(case, k, calls, rounds, arms), "machine": bench.machine()}
 
 
 def main():
