@@ -7,11 +7,25 @@ the IQN ones by the library's own initialiser (the crossing test is about that i
 
 from __future__ import annotations
 
+import atexit
+import shutil
+import tempfile
+
 import jax
 import numpy as np
 import pytest
 
 from mqncqr.networks import Critic
+
+# Many tests compile the very same program (a tiny config trained, interrupted and resumed,
+# one train() per call): a compilation cache on disk, new for every run of the suite and
+# private to each worker process, compiles it once. Only compilation is skipped; the jitted
+# functions' own caches, which the no-recompilation tests count, are untouched.
+_JAX_CACHE = tempfile.mkdtemp(prefix="mqncqr-tests-jax-cache-")
+atexit.register(shutil.rmtree, _JAX_CACHE, ignore_errors=True)
+jax.config.update("jax_compilation_cache_dir", _JAX_CACHE)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 
 HIDDEN, EMBED = 16, 8
 OBS_DIM, ACT_DIM = 3, 2
@@ -54,3 +68,15 @@ def iqn_params():
     """Twin IQN parameters from Critic.init (a cheap-to-compile key implementation)."""
     key = jax.random.key(1, impl="unsafe_rbg")
     return jax.jit(lambda k: tiny_critic(kind="iqn").init(k, OBS_DIM, ACT_DIM))(key)
+
+
+# The suite runs on 2 workers (pytest-xdist, `--dist loadscope`: a module's tests stay on one
+# worker so that its fixtures are built once), and a worker takes modules in collection
+# order. These take minutes each, so they start first and the rest fills the other worker.
+LONGEST_FIRST = ("test_two_paths.py", "test_two_paths_baselines.py", "test_workflow.py",
+                 "test_mqn_cqr_update.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: same order within
