@@ -579,3 +579,59 @@ def test_quantiles_in_blocks_equal_the_whole_batch(mqn_params, iqn_params, kind,
     for a, b in zip(jax.tree.leaves(g_whole), jax.tree.leaves(g_blocks), strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
 
+
+
+@pytest.mark.parametrize("shape", [(7, 16), (2, 3, 5, 8)])
+def test_two_means_layer_norm_equals_flax_in_value_and_gradient(shape):
+    """`networks.layer_norm` (hand-written backward) against flax's LayerNorm differentiated
+    by autodiff: rows of very different scales and offsets, one constant row (variance 0)."""
+    import flax.linen as nn
+
+    rng = np.random.default_rng(len(shape))
+    row_scale = 10.0 ** rng.uniform(-2, 2, shape[:-1] + (1,))
+    x = (rng.normal(size=shape) * row_scale + rng.normal(size=shape[:-1] + (1,))).astype(
+        np.float32)
+    x[(0,) * (len(shape) - 1)] = 1.5  # a constant row
+    scale, bias = (rng.normal(size=shape[-1]).astype(np.float32) for _ in range(2))
+    weights = rng.normal(size=shape).astype(np.float32)
+
+    def flax_layer_norm(x, scale, bias):
+        return nn.LayerNorm().apply({"params": {"scale": scale, "bias": bias}}, x)
+
+    def value_and_grads(layer_norm):
+        loss = lambda *a: jnp.sum(jnp.tanh(layer_norm(*a)) * weights)  # noqa: E731
+        return jax.jit(lambda *a: (layer_norm(*a), jax.grad(loss, (0, 1, 2))(*a)))(
+            x, scale, bias)
+
+    (y_ref, grads_ref), (y, grads) = map(value_and_grads,
+                                         (flax_layer_norm, networks.layer_norm))
+    np.testing.assert_allclose(y, y_ref, atol=2e-6)
+    for got, want in zip(grads, grads_ref, strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5 * np.abs(want).max())
+
+
+def test_two_means_layer_norm_critic_gives_the_same_quantiles_and_gradients(mqn_params):
+    """A critic with layer_norm_backward='two-means' against the default: the same
+    parameters give the same quantiles (full set and one index read by the penalty's loop,
+    which keeps autodiff's LayerNorm inside) and the same parameter gradients."""
+    rng = np.random.default_rng(3)
+    obs = jnp.asarray(rng.normal(size=(6, OBS)), jnp.float32)
+    act = jnp.asarray(rng.uniform(-1, 1, (6, 4, ACT)), jnp.float32)
+    fractions = sample_fractions("iqn", jax.random.PRNGKey(2), 6, 8)
+    released = dict(anchor="bottom", gap_weight="count", nonneg="relu")
+
+    def read(critic, params):  # -> ([E, 6, 8], [E, 6, 4])
+        full = critic.quantiles(params, obs, act[:, 0], fractions)
+        at_index = critic.read_index(params, obs[:, None], act, fractions.tau[:, None], 5)
+        return full, at_index
+
+    def value_and_grads(backward):
+        critic = tiny_critic(**released, layer_norm_backward=backward)
+        loss = lambda p: sum(jnp.sum(jnp.sin(z)) for z in read(critic, p))  # noqa: E731
+        return jax.jit(lambda p: (read(critic, p), jax.grad(loss)(p)))(mqn_params)
+
+    (values_ref, grads_ref), (values, grads) = map(value_and_grads, ("autodiff", "two-means"))
+    for got, want in zip(values, values_ref, strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    for got, want in zip(jax.tree.leaves(grads), jax.tree.leaves(grads_ref), strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5 * np.abs(want).max())
