@@ -41,7 +41,6 @@ SLOW_CONFIGS = {
     "lagrange_off": dict(lagrange_threshold=-1.0),
     "fixed_alpha": dict(learn_alpha=False),
     "target_policy": dict(target_policy=True),
-    "layer_norm_two_means": dict(layer_norm_backward="two-means"),
 }
 
 
@@ -194,7 +193,6 @@ def test_update_single_option_configs(name):
     ("critic", "qrdqn"), ("anchor", "top"), ("gap_weight", "area"), ("nonneg", "abs"),
     ("fraction_scheme", "sobol"), ("penalty", "cql2"), ("risk", "cvar:0"), ("hidden", 0),
     ("gamma", 1.5), ("target_update_rate", 0.0), ("critic_lr", 0.0), ("matmul_dtype", "fp8"),
-    ("layer_norm_backward", "fast"),
 ])
 def test_config_validation(field, value):
     with pytest.raises(ValueError):

@@ -28,63 +28,6 @@ def bf16_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_elem
                                dimension_numbers, preferred_element_type=jnp.float32)
 
 
-LAYER_NORM_BACKWARDS = ("autodiff", "two-means")
-LAYER_NORM_EPSILON = 1e-6  # flax's default
-
-
-def _layer_norm_forward(x, scale, bias):  # x [..., H], scale and bias [H]
-    mean = jnp.mean(x, -1, keepdims=True)  # [..., 1]
-    var = jnp.maximum(jnp.mean(x * x, -1, keepdims=True) - mean * mean, 0.0)  # as flax
-    rstd = jax.lax.rsqrt(var + LAYER_NORM_EPSILON)  # [..., 1]
-    xhat = (x - mean) * rstd  # [..., H]
-    return xhat * scale + bias, (xhat, rstd, scale)
-
-
-@jax.custom_vjp
-def layer_norm(x, scale, bias):
-    """flax's LayerNorm (the same forward, to float rounding) with a hand-written backward.
-
-    Autodiff of flax's LayerNorm derives the input gradient through the variance, and XLA's
-    CPU backend fuses the row reductions of that derivation into their full-size consumers:
-    on the prediction's [2, 256, 32, 256] activations its backward was ~20x its forward.
-    This one is the textbook form, dx = rstd (g - mean(g) - xhat mean(g xhat)) with g =
-    dy scale, with a fusion barrier after the two row means (docs/performance.md).
-    """
-    return _layer_norm_forward(x, scale, bias)[0]
-
-
-def _layer_norm_backward(residuals, dy):  # dy [..., H] -> dx [..., H], dscale, dbias [H]
-    xhat, rstd, scale = residuals
-    g = dy * scale  # [..., H]
-    mean_g, mean_gx = jax.lax.optimization_barrier(
-        (jnp.mean(g, -1, keepdims=True), jnp.mean(g * xhat, -1, keepdims=True)))  # [..., 1]
-    lead = tuple(range(dy.ndim - 1))
-    return rstd * (g - mean_g - xhat * mean_gx), jnp.sum(dy * xhat, lead), jnp.sum(dy, lead)
-
-
-layer_norm.defvjp(_layer_norm_forward, _layer_norm_backward)
-
-
-class TwoMeansLayerNorm(nn.Module):
-    """nn.LayerNorm's parameters (`scale` ones, `bias` zeros) through :func:`layer_norm`."""
-
-    @nn.compact
-    def __call__(self, x):  # [..., H] -> [..., H]
-        scale = self.param("scale", nn.initializers.ones, (x.shape[-1],))
-        bias = self.param("bias", nn.initializers.zeros, (x.shape[-1],))
-        return layer_norm(x, scale, bias)
-
-
-def _layer_norm(backward: str) -> nn.Module:
-    """A LayerNorm whose backward pass is autodiff's or the two-means one (same numbers)."""
-    if backward == "two-means":
-        return TwoMeansLayerNorm()
-    if backward != "autodiff":
-        raise ValueError(f"layer_norm_backward={backward!r}: choose one of "
-                         f"{LAYER_NORM_BACKWARDS}")
-    return nn.LayerNorm()
-
-
 def _dense(features: int, matmul_dtype: str = "float32") -> nn.Dense:
     """nn.Dense with fp32 parameters; its matmul in `matmul_dtype` (fp32 out either way)."""
     if matmul_dtype == "bfloat16":
@@ -107,15 +50,14 @@ class QuantileTrunk(nn.Module):
     hidden: int = 256
     embed_dim: int = 64
     matmul_dtype: str = "float32"  # of the three hidden layers, where the cost is
-    layer_norm_backward: str = "autodiff"
 
     def setup(self):
         self.Dense_0 = _dense(self.hidden, self.matmul_dtype)  # psi
-        self.LayerNorm_0 = _layer_norm(self.layer_norm_backward)
+        self.LayerNorm_0 = nn.LayerNorm()
         self.Dense_1 = _dense(self.hidden, self.matmul_dtype)  # phi
-        self.LayerNorm_1 = _layer_norm(self.layer_norm_backward)
+        self.LayerNorm_1 = nn.LayerNorm()
         self.Dense_2 = _dense(self.hidden, self.matmul_dtype)  # the product's layer
-        self.LayerNorm_2 = _layer_norm(self.layer_norm_backward)
+        self.LayerNorm_2 = nn.LayerNorm()
         self.Dense_3 = nn.Dense(1)
 
     def state_action_features(self, obs, act):  # obs [..., S], act [..., A] -> psi [..., H]
@@ -150,11 +92,9 @@ class IQNCritic(nn.Module):
     hidden: int = 256
     embed_dim: int = 64
     matmul_dtype: str = "float32"
-    layer_norm_backward: str = "autodiff"
 
     def setup(self):
-        self.QuantileTrunk_0 = QuantileTrunk(self.hidden, self.embed_dim, self.matmul_dtype,
-                                             self.layer_norm_backward)
+        self.QuantileTrunk_0 = QuantileTrunk(self.hidden, self.embed_dim, self.matmul_dtype)
 
     def column(self, y):  # mixed features [..., H] -> [...] (an IQN's quantile itself)
         return self.QuantileTrunk_0.finish(y)
@@ -205,14 +145,12 @@ class MQNCritic(nn.Module):
     gap_scale: float = 32.0
     nonneg: str = "softplus"
     matmul_dtype: str = "float32"
-    layer_norm_backward: str = "autodiff"
 
     def setup(self):
-        self.QuantileTrunk_0 = QuantileTrunk(self.hidden, self.embed_dim, self.matmul_dtype,
-                                             self.layer_norm_backward)
+        self.QuantileTrunk_0 = QuantileTrunk(self.hidden, self.embed_dim, self.matmul_dtype)
         # the base value b(s, a); names as the compact form gave them (output layer first)
         self.Dense_0 = nn.Dense(1)
-        self.LayerNorm_0 = _layer_norm(self.layer_norm_backward)
+        self.LayerNorm_0 = nn.LayerNorm()
         self.Dense_1 = nn.Dense(self.hidden)
 
     def column(self, y):  # mixed features [..., H] -> [...] non-negative gaps
@@ -283,17 +221,15 @@ class Critic:
     grid_size: int = 8
     matmul_dtype: str = "float32"
     batch_blocks: int = 1
-    layer_norm_backward: str = "autodiff"
 
     @property
     def module(self) -> nn.Module:
         if self.kind == "iqn":
-            return IQNCritic(self.hidden, self.embed_dim, self.matmul_dtype,
-                             self.layer_norm_backward)
+            return IQNCritic(self.hidden, self.embed_dim, self.matmul_dtype)
         if self.kind == "mqn":
             return MQNCritic(
                 self.hidden, self.embed_dim, self.anchor, self.gap_weight, self.gap_scale,
-                self.nonneg, self.matmul_dtype, self.layer_norm_backward,
+                self.nonneg, self.matmul_dtype,
             )
         raise ValueError(f"unknown critic kind {self.kind!r}; choose 'mqn' or 'iqn'")
 
@@ -379,16 +315,13 @@ class Critic:
         skipped ones are never embedded either.
         """
         module = self.module
-        # the loop keeps autodiff's LayerNorm backward: there it fuses with the matmuls
-        # around it, and the two-means one made the penalty loop slower (docs/performance.md)
-        loop_module = dataclasses.replace(self, layer_norm_backward="autodiff").module
         inputs = jnp.broadcast_shapes(obs.shape[:-1], act.shape[:-1])
         obs = jnp.broadcast_to(obs, inputs + obs.shape[-1:])
         act = jnp.broadcast_to(act, inputs + act.shape[-1:])
         weights = jax.lax.stop_gradient(self.offset_weights(tau, index))  # [..., N]
 
         def column_at(p, psi, tau_j):  # one fraction's column, its features included -> [...]
-            return loop_module.apply(p, psi, tau_j, method=lambda m, s, t: m.column(
+            return module.apply(p, psi, tau_j, method=lambda m, s, t: m.column(
                 m.QuantileTrunk_0.mix_at(s, t)))
 
         def one(p):  # one ensemble member -> [...]

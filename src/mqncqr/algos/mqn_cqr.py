@@ -35,7 +35,6 @@ from mqncqr.losses import (
 from mqncqr.networks import (
     ANCHORS,
     GAP_WEIGHTS,
-    LAYER_NORM_BACKWARDS,
     MATMUL_DTYPES,
     NONNEGS,
     Critic,
@@ -141,16 +140,12 @@ class MQNCQRConfig:
     matmul_dtype: str = "float32"
     """Critic hidden-layer matmuls: 'float32', or 'bfloat16' inputs with fp32 accumulation
     and fp32 results (parameters, losses and optimiser stay fp32)."""
-    layer_norm_backward: str = "autodiff"
-    """The critic's LayerNorm backward pass: 'autodiff' (flax's), or 'two-means'
-    (`networks.layer_norm`, the textbook input gradient; the same gradients to float
-    rounding). The penalty's by-fraction loop keeps autodiff's either way."""
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad field."""
         choices = dict(critic=("mqn", "iqn"), anchor=ANCHORS, gap_weight=GAP_WEIGHTS,
                        nonneg=NONNEGS, fraction_scheme=SCHEMES, penalty=PENALTIES,
-                       matmul_dtype=MATMUL_DTYPES, layer_norm_backward=LAYER_NORM_BACKWARDS)
+                       matmul_dtype=MATMUL_DTYPES)
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}: choose one of {allowed}")
@@ -166,8 +161,7 @@ class MQNCQRConfig:
     @property
     def critic_net(self) -> Critic:
         return Critic(self.critic, self.hidden, self.embed_dim, self.anchor, self.gap_weight,
-                      self.gap_scale, self.nonneg, self.grid_size, self.matmul_dtype,
-                      layer_norm_backward=self.layer_norm_backward)
+                      self.gap_scale, self.nonneg, self.grid_size, self.matmul_dtype)
 
 
 @struct.dataclass
