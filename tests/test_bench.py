@@ -25,10 +25,15 @@ def test_update_flops_counts_one_update_exactly():
 
 def test_bench_case_row_has_the_spec7_keys_and_counts_seed_updates():
     case = bench.Case("bc", (("actor_hidden", 16), ("batch_size", 32)), seeds=2)
-    row = bench.bench_case("tiny-bc-2seeds", case, scan_steps=2, repeats=1, data_size=500)
+    row = bench.bench_case("tiny-bc-2seeds", case, scan_steps=2, repeats=3, data_size=500)
     assert {"name", "updates_per_s", "gflop_per_update", "achieved_gflops", "peak_memory_mb",
             "config"} <= set(row)
     assert row["seeds"] == 2 and row["updates_per_s"] > 0
+    # every timed call is reported; the overall rate (all updates over all the calls' time)
+    # lies between the slowest and the fastest call's
+    calls = row["call_updates_per_s"]
+    assert len(calls) == 3
+    assert min(calls) * (1 - 1e-9) <= row["updates_per_s"] <= max(calls) * (1 + 1e-9)
     # two dense layers of 16 and the heads on 32 rows: forward + backward is tens of kFLOP
     assert 1e-6 < row["gflop_per_update"] < 1e-3
     assert row["config"]["actor_hidden"] == 16

@@ -2,9 +2,11 @@
 
 Each case runs `scan_steps` updates per compiled call on random hopper-sized data living on
 the device, exactly as the trainer does; the figure is updates/s over `repeats` calls after
-one warm-up call. GFLOP per update comes from XLA's cost analysis of *one* update, lowered
-but not yet optimised: the cost analysis of a compiled `lax.scan` counts its body once, not
-once per iteration, and on the CPU backend it misses matmuls fused into library calls.
+one warm-up call, and each call's own rate is kept too (`call_updates_per_s`: on a shared
+machine their spread is the noise of the figure). GFLOP per update comes from XLA's cost
+analysis of *one* update, lowered but not yet optimised: the cost analysis of a compiled
+`lax.scan` counts its body once, not once per iteration, and on the CPU backend it misses
+matmuls fused into library calls.
 A case with several seeds runs them vmapped in one program; its updates/s counts updates of
 every seed (seed-updates per second).
 
@@ -239,13 +241,15 @@ def bench_case(name: str, case: Case, scan_steps: int | None = None, repeats: in
     compiled = chunk.lower(state, data, key).compile()
     state, metrics = chunk(state, data, key)  # warm-up
     jax.block_until_ready(metrics)
-    start = time.perf_counter()
+    call_seconds = []  # each call timed alone: the spread shows how steady the machine was
     for i in range(repeats):
+        start = time.perf_counter()
         state, metrics = chunk(state, data, jax.random.fold_in(key, i) if not seeds else
                                jax.vmap(jax.random.fold_in, (0, None))(key, i))
-    jax.block_until_ready(metrics)
-    seconds = time.perf_counter() - start
-    ups = scan_steps * repeats * case.seeds / seconds  # seed-updates per second
+        jax.block_until_ready(metrics)
+        call_seconds.append(time.perf_counter() - start)
+    updates_per_call = scan_steps * case.seeds  # seed-updates
+    ups = updates_per_call * repeats / sum(call_seconds)
     gflop = None if flops is None else flops / 1e9
     memory = compiled.memory_analysis()
     peak_mb = None
@@ -257,7 +261,8 @@ def bench_case(name: str, case: Case, scan_steps: int | None = None, repeats: in
             "gflop_full_set": None if full_set is None else full_set / 1e9,
             "achieved_gflops": None if gflop is None else gflop * ups,
             "peak_memory_mb": peak_mb, "config": dataclasses.asdict(config),
-            "scan_steps": scan_steps, "repeats": repeats}
+            "scan_steps": scan_steps, "repeats": repeats,
+            "call_updates_per_s": [updates_per_call / t for t in call_seconds]}
 
 
 def machine() -> dict:

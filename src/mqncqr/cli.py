@@ -220,7 +220,10 @@ def cmd_bench(argv: list[str]) -> int:
                                        f" GFLOP/s = {row['fraction_of_ceiling']:.0%} of "
                                        "ceiling")
         memory = "" if row["peak_memory_mb"] is None else f", peak {row['peak_memory_mb']:.0f} MB"
-        print(f"{name:22s} {row['updates_per_s']:8.2f} updates/s{share}{memory}", flush=True)
+        calls = row["call_updates_per_s"]
+        spread = f" (calls {min(calls):.2f}-{max(calls):.2f})" if len(calls) > 1 else ""
+        print(f"{name:22s} {row['updates_per_s']:8.2f} updates/s{spread}{share}{memory}",
+              flush=True)
         if args.json:  # written after every case: a long benchmark loses nothing
             write_json_atomic(args.json, {"machine": dict(bench.machine(),
                                                           ceiling_gflops=ceiling,
