@@ -39,10 +39,11 @@ def test_bench_case_row_has_the_spec7_keys_and_counts_seed_updates():
     assert row["config"]["actor_hidden"] == 16
 
 
-def test_every_default_case_builds_a_valid_config():
+def test_every_case_builds_a_valid_config():
     from mqncqr.algos import get_algorithm
 
-    for name in bench.DEFAULT_CASES:
+    assert set(bench.DEFAULT_CASES) | set(bench.TOO_LARGE_FOR_CPU) == set(bench.CASES)
+    for name in bench.CASES:
         case = bench.CASES[name]
         config = get_algorithm(case.algo).default_config()
         dataclasses.replace(config, **dict(case.overrides)).validate()

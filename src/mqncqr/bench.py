@@ -82,9 +82,19 @@ CASES = {
                                  seeds=5, scan_steps=4),
     "mqn-cqr-cql-5seeds": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql").items()),
                                seeds=5, scan_steps=8),
+    # for a GPU, where a loop of small kernels may lose to one large pass: -fast with its
+    # penalty's grid evaluated at once, and the whole-set reference vmapped over 5 seeds
+    # (about 28 GB; under a vmap the by-fraction loop runs to the longest seed's index)
+    "mqn-cqr-cql-fast-whole-set": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8),
+                                                   ("penalty_by_fraction", False)),
+                                       scan_steps=8),
+    "mqn-cqr-cql-whole-set-5seeds": Case("mqn-cqr", tuple(dict(
+        RELEASED_MQN, penalty="cql", penalty_by_fraction=False).items()), seeds=5,
+        scan_steps=4),
 }
 # what `mqncqr bench` runs without --cases: everything that fits a 24 GiB, 2-core machine
-DEFAULT_CASES = tuple(n for n in CASES if n != "mqn-cqr-cql-5seeds")
+TOO_LARGE_FOR_CPU = ("mqn-cqr-cql-5seeds", "mqn-cqr-cql-whole-set-5seeds")
+DEFAULT_CASES = tuple(n for n in CASES if n not in TOO_LARGE_FOR_CPU)
 
 
 def matmul_ceiling(size: int = 2048, repeats: int = 5) -> float:

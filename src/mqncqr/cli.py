@@ -193,7 +193,8 @@ def cmd_bench(argv: list[str]) -> int:
     parser.add_argument("--json", help="also write the results to this JSON file")
     parser.add_argument("--cases", nargs="*", default=list(bench.DEFAULT_CASES),
                         help=f"cases to run, from {', '.join(bench.CASES)} (default: all "
-                        "but mqn-cqr-cql-5seeds, which needs about 40 GB)")
+                        f"but {' and '.join(bench.TOO_LARGE_FOR_CPU)}, which need "
+                        "tens of GB)")
     parser.add_argument("--scan-steps", type=int, default=None,
                         help="updates per compiled call (default: each case's own)")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per case")

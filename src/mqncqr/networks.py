@@ -353,8 +353,8 @@ def weighted_column_sum(column, params, psi, tau, weights):
     even their fraction features. The backward pass recomputes each visited fraction's
     forward: one more forward pass (4 column matmul passes per fraction instead of 3), but
     every tensor stays the size of one fraction and nothing of size N is carried. (Keeping
-    the matmul outputs for the backward pass instead was 1.6x slower here: the loop then
-    carries, and copies, the buffer that holds them.)
+    the matmul outputs for the backward pass instead was tried three times and never paid:
+    scripts/penalty_store_probe.py, docs/performance.md.)
     """
     return _column_sum_forward(column, params, psi, tau, weights)
 
