@@ -8,6 +8,7 @@ the IQN ones by the library's own initialiser (the crossing test is about that i
 from __future__ import annotations
 
 import atexit
+import os
 import shutil
 import tempfile
 
@@ -23,9 +24,14 @@ from mqncqr.networks import Critic
 # functions' own caches, which the no-recompilation tests count, are untouched.
 _JAX_CACHE = tempfile.mkdtemp(prefix="mqncqr-tests-jax-cache-")
 atexit.register(shutil.rmtree, _JAX_CACHE, ignore_errors=True)
-jax.config.update("jax_compilation_cache_dir", _JAX_CACHE)
-jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+_CACHE_SETTINGS = {"jax_compilation_cache_dir": _JAX_CACHE,
+                   "jax_persistent_cache_min_entry_size_bytes": -1,
+                   "jax_persistent_cache_min_compile_time_secs": 0}
+for _name, _value in _CACHE_SETTINGS.items():
+    jax.config.update(_name, _value)
+    # and for the `mqncqr` processes a test starts (Ctrl-C): what they compile, the test's
+    # own process then finds in the cache
+    os.environ[_name.upper()] = str(_value)
 
 HIDDEN, EMBED = 16, 8
 OBS_DIM, ACT_DIM = 3, 2
