@@ -65,3 +65,16 @@ def test_presets_lists_released_and_paper_tasks(capsys):
 def test_bench_rejects_unknown_case(capsys):
     code, _, err = run_cli(["bench", "--cases", "nope"], capsys)
     assert code == 2 and "unknown bench case" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("presets, risk", [
+    ([], "cvar:0.1"),  # the front door is risk-averse
+    (["--preset", "released"], "cvar:0.1"),  # a preset that says nothing of the risk
+    (["--preset", "hopper-medium-neutral"], "neutral"),  # one that does
+])
+def test_train_risk_default_is_cvar_unless_a_flag_or_preset_chooses(presets, risk, capsys):
+    code, out, _ = run_cli(["train", *presets, "--help"], capsys)
+    assert code == 0
+    flat = "".join(ch for ch in out if not ch.isspace() and ch not in "│")  # the help's box
+    after = flat.split("--riskSTR", 1)[1]
+    assert after[: after.index(")") + 1].endswith(f"(default:{risk})"), after[:200]

@@ -15,7 +15,7 @@ from scipy.integrate import quad
 from scipy.special import ndtri
 
 from mqncqr.fractions import fixed_fractions, sample_fractions
-from mqncqr.risk import RiskMeasure, estimate_risk, full_set_weights
+from mqncqr.risk import CPW_MIN_ETA, RiskMeasure, estimate_risk, full_set_weights
 
 SEEDS = st.integers(0, 2**31 - 1)
 OBS = np.zeros((4, OBS_DIM), np.float32)
@@ -149,7 +149,8 @@ def test_cvar_full_set_weights_renormalised(seed, eta, scheme):
 
 
 # cpw's inverse is a bisection loop that compiles on every eager call: it gets fixed values
-CPW = [RiskMeasure("cpw", 0.5), RiskMeasure("cpw", 0.71), RiskMeasure("cpw", 1.3)]
+CPW = [RiskMeasure("cpw", CPW_MIN_ETA), RiskMeasure("cpw", 0.5), RiskMeasure("cpw", 0.71),
+       RiskMeasure("cpw", 1.3)]
 DISTORTIONS = st.one_of(
     st.builds(lambda b: RiskMeasure("wang", b), st.floats(-2.0, 2.0)),
     st.builds(lambda p: RiskMeasure("pow", p), st.floats(-3.0, 3.0)),
@@ -183,6 +184,36 @@ def _check_distortion(risk):
     u = _U[(_U > 0.01) & (_U < 0.99)]
     back = np.asarray(risk.cumulative_weight(risk.distort(jnp.asarray(u))))
     np.testing.assert_allclose(back, u, atol=2e-3)  # h = g^-1
+
+
+def test_cpw_below_its_bound_is_not_a_distortion():
+    """Why parse refuses cpw:eta < CPW_MIN_ETA: the weighting function then decreases
+    somewhere on (0, 1) (direct NumPy on a fine grid), so it maps no fraction set in order."""
+    u = np.linspace(1e-6, 1 - 1e-6, 200_001)
+    g = lambda e: u**e / (u**e + (1 - u) ** e) ** (1 / e)  # noqa: E731
+    assert np.any(np.diff(g(0.27)) < 0)
+    assert np.all(np.diff(g(CPW_MIN_ETA)) >= 0)
+
+
+@settings(max_examples=20, deadline=None)
+@given(risk=DISTORTIONS, seed=SEEDS)
+def test_released_clip_leaves_every_measure_but_cvar_as_it_is(risk, seed):
+    """The released code's clip is a CVaR weight: it must not turn wang or pow into neutral."""
+    fr = sample_fractions("iqn", _key(seed), 2, 32)
+    clipped = np.asarray(full_set_weights(risk, fr, released_clip=True))
+    plain = np.asarray(full_set_weights(risk, fr))
+    if risk.kind == "cvar":
+        ref = np.asarray(fr.widths) * np.minimum((np.asarray(fr.tau) < risk.param)
+                                                 / risk.param, 5.0)
+        np.testing.assert_allclose(clipped, ref, rtol=1e-5, atol=1e-7)
+    else:
+        np.testing.assert_array_equal(clipped, plain)
+        for kind, gap_weight in (("mqn", "count"), ("mqn", "width"), ("iqn", "count")):
+            critic = FakeCritic(_square, kind, gap_weight)
+            args = (None, OBS, ACT, risk, _key(seed), 64, "iqn")
+            np.testing.assert_array_equal(
+                np.asarray(estimate_risk(critic, *args, released_clip=True)),
+                np.asarray(estimate_risk(FakeCritic(_square, kind, gap_weight), *args)))
 
 
 @settings(max_examples=20, deadline=None)
@@ -219,7 +250,8 @@ def test_distortion_closed_forms():
 
 
 @pytest.mark.parametrize("spec", ["cvar:0", "cvar:1.5", "foo", "cvar:abc", "neutral:1",
-                                  "cvar:-0.1", "cvar:nan", "cpw:0", "wang:inf", "cvar:"])
+                                  "cvar:-0.1", "cvar:nan", "cpw:0", "cpw:0.2", "cpw:0.27",
+                                  "wang:inf", "cvar:"])
 def test_parse_errors(spec):
     with pytest.raises(ValueError):
         RiskMeasure.parse(spec)
@@ -228,6 +260,7 @@ def test_parse_errors(spec):
 @pytest.mark.parametrize("spec,kind,param", [
     ("cvar:1", "cvar", 1.0), ("cvar:0.1", "cvar", 0.1), ("neutral", "neutral", 1.0),
     ("wang:-0.75", "wang", -0.75), ("cpw:0.71", "cpw", 0.71), ("pow:-2", "pow", -2.0),
+    (f"cpw:{CPW_MIN_ETA}", "cpw", CPW_MIN_ETA),
     (" CVaR:0.25 ", "cvar", 0.25),
 ])
 def test_parse_ok(spec, kind, param):

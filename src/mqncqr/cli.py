@@ -50,7 +50,7 @@ def _fail(message: str) -> int:
 
 def cmd_train(argv: list[str]) -> int:
     from mqncqr.algos import get_algorithm
-    from mqncqr.algos.presets import apply_presets
+    from mqncqr.algos.presets import PRESETS, apply_presets
     from mqncqr.tasks import get_task
     from mqncqr.train import RunArgs, train, train_seeds
 
@@ -68,7 +68,8 @@ def cmd_train(argv: list[str]) -> int:
     algo = get_algorithm(known.algo)
     task = get_task(known.dataset, known.env, known.stochastic)
     config = apply_presets(task.configure(algo.default_config()), known.preset)
-    if "--risk" not in argv and not known.preset and hasattr(config, "risk"):
+    if "--risk" not in argv and hasattr(config, "risk") and not any(
+            "risk" in PRESETS.get(name, {}) for name in known.preset):
         config = dataclasses.replace(config, risk="cvar:0.1")  # the front door is risk-averse
     run_defaults = RunArgs(**dict(task.run_overrides, algo=algo.name, dataset=task.name,
                                   preset=tuple(known.preset), env=known.env,

@@ -21,6 +21,8 @@ from mqncqr.fractions import Fractions, sample_fractions, scale_fractions
 
 KINDS = ("neutral", "cvar", "wang", "cpw", "pow")
 _EPS = 1e-6
+# cpw's u^eta / (u^eta + (1-u)^eta)^(1/eta) is increasing on (0, 1) only for eta >= 0.2792...
+CPW_MIN_ETA = 0.28
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,8 +50,10 @@ class RiskMeasure:
             raise ValueError(f"risk {spec!r}: the parameter must be finite")
         if kind == "cvar" and not 0.0 < value <= 1.0:
             raise ValueError(f"risk {spec!r}: eta must lie in (0, 1]")
-        if kind == "cpw" and value <= 0.0:
-            raise ValueError(f"risk {spec!r}: eta must be positive")
+        if kind == "cpw" and value < CPW_MIN_ETA:
+            # below this the weighting function is not monotone: no distortion of (0, 1)
+            raise ValueError(f"risk {spec!r}: cpw needs eta >= {CPW_MIN_ETA} (below it the "
+                             "weighting function is not increasing)")
         return RiskMeasure(kind, value)
 
     def __str__(self) -> str:
@@ -116,12 +120,12 @@ def full_set_weights(risk: RiskMeasure, fractions: Fractions, released_clip: boo
 
     CVaR: the cells with tau < eta, weighted by width and renormalised. Other measures: the
     mass h(right edge) - h(left edge) of each cell. `released_clip` reproduces the authors'
-    code: width * min(1{tau < eta} / eta, 5), not renormalised (half of CVaR_0.1).
+    code: width * min(1{tau < eta} / eta, 5), not renormalised (half of CVaR_0.1). It is a
+    CVaR weight: the other measures ignore it.
     """
     widths = fractions.widths  # [B, N]
-    if released_clip:
-        eta = risk.param if risk.kind == "cvar" else 1.0
-        return widths * jnp.minimum((fractions.tau < eta) / eta, 5.0)
+    if released_clip and risk.kind == "cvar":
+        return widths * jnp.minimum((fractions.tau < risk.param) / risk.param, 5.0)
     if risk.kind == "neutral":
         return fractions.weights
     if risk.kind == "cvar":
@@ -142,6 +146,7 @@ def estimate_risk(critic, params, obs, act, risk: RiskMeasure, key, n: int, sche
                   released_clip: bool = False):
     """rho_eta of Z(s, a) for every ensemble member. obs [B, S], act [B, A] -> [E, B]."""
     batch = obs.shape[0]
+    released_clip = released_clip and risk.kind == "cvar"  # a CVaR weight only
     needs_full_set = released_clip or (critic.kind == "mqn" and critic.gap_weight == "count")
     if needs_full_set:
         fractions = sample_fractions(scheme, key, batch, n)

@@ -81,7 +81,8 @@ class MQNCQRConfig:
     risk: str = "neutral"
     """Risk measure of the actor: neutral, cvar:ETA, wang:BETA, cpw:ETA, pow:ETA."""
     released_cvar_clip: bool = False
-    """Compatibility: the released code's CVaR weights (1/eta)1{tau<eta} clipped at 5."""
+    """Compatibility: the released code's CVaR weights (1/eta)1{tau<eta} clipped at 5 (CVaR
+    only: the other risk measures are read as without it)."""
     gamma: float = 0.99
     """Discount factor."""
     kappa: float = 1.0
