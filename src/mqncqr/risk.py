@@ -32,7 +32,7 @@ class RiskMeasure:
 
     @staticmethod
     def parse(spec: str) -> RiskMeasure:
-        """'neutral', 'cvar:ETA' (0 < ETA <= 1), 'wang:BETA', 'cpw:ETA' (ETA > 0), 'pow:ETA'."""
+        """'neutral', 'cvar:ETA' (0 < ETA <= 1), 'wang:BETA', 'cpw:ETA' (ETA >= 0.28), 'pow:ETA'."""
         kind, _, arg = spec.strip().partition(":")
         kind = kind.lower()
         if kind not in KINDS:
@@ -89,7 +89,7 @@ class RiskMeasure:
         if k == "pow":
             e = 1.0 + abs(p)
             return t**e if p >= 0 else 1 - (1 - t) ** e
-        # cpw has no closed-form inverse: bisection (g is increasing for the usual eta)
+        # cpw has no closed-form inverse: bisection (g is increasing for eta >= CPW_MIN_ETA)
         lo, hi = jnp.zeros_like(t), jnp.ones_like(t)
 
         def body(_, bounds):
