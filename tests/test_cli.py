@@ -78,3 +78,72 @@ def test_train_risk_default_is_cvar_unless_a_flag_or_preset_chooses(presets, ris
     flat = "".join(ch for ch in out if not ch.isspace() and ch not in "│")  # the help's box
     after = flat.split("--riskSTR", 1)[1]
     assert after[: after.index(")") + 1].endswith(f"(default:{risk})"), after[:200]
+
+
+TINY = ["--hidden", "16", "--embed-dim", "8", "--actor-hidden", "16", "--n-quantiles", "8",
+        "--batch-size", "16", "--no-progress"]
+
+
+def one_line(code, err, needle):
+    assert code == 2 and "Traceback" not in err, err
+    assert len([line for line in err.strip().splitlines() if line.strip()]) == 1, err
+    assert needle in err, err
+
+
+def test_a_diverging_run_stops_with_one_line_that_says_what_is_kept(tmp_path, capsys):
+    out = tmp_path / "div"
+    code, _, err = run_cli(["train", "--steps", "20", "--scan-steps", "10", "--eval-every", "0",
+                            "--critic-lr", "1e30", "--out", str(out), *TINY], capsys)
+    one_line(code, err, "training diverged")
+    assert "no checkpoint had been saved yet" in err
+    assert (out / "progress.csv").read_text().count("\n") == 2  # header + the diverged row
+    code, _, err = run_cli(["train", "--resume", "--out", str(out)], capsys)
+    one_line(code, err, "has no checkpoint to resume from")
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["train", "--seed", "99999999999999999999"], "seeds must lie in [0, 2**32)"),
+    (["train", "--seeds", "0", "-1"], "seeds must lie in [0, 2**32)"),
+    (["train", "--penalty", "cql", "--penalty-chunks", "7"], "must divide"),
+    (["train", "--penalty", "paper", "--penalty-chunks", "2"], "has none to chunk"),
+    (["train", "--resume", "--out", "x", "--steps", "0"], "--steps must be positive"),
+    (["bench", "--cases"], "at least one case"),
+    (["bench", "--cases", "sac", "--json", "/nonexistent/dir/b.json"], "not a writable"),
+])
+def test_more_bad_arguments_exit_2_with_one_line_before_any_work(argv, needle, tmp_path,
+                                                                 capsys):
+    out = tmp_path / "never"
+    extra = ["--out", str(out)] if argv[0] == "train" and "--resume" not in argv else []
+    code, _, err = run_cli(argv + extra, capsys)
+    one_line(code, err, needle)
+    assert not out.exists()  # refused before anything was created
+
+
+def test_seeds_are_all_checked_before_any_directory_is_made(tmp_path, capsys):
+    root = tmp_path / "five"
+    (root / "seed6").mkdir(parents=True)
+    (root / "seed6" / "keep.txt").write_text("keep")
+    code, _, err = run_cli(["train", "--seeds", "5", "6", "--steps", "10", "--out", str(root),
+                            *TINY], capsys)
+    one_line(code, err, "seed6 exists and is not empty")
+    assert sorted(p.name for p in root.iterdir()) == ["seed6"]  # no seed5/ left behind
+    assert (root / "seed6" / "keep.txt").read_text() == "keep"
+
+
+def test_a_corrupt_json_file_is_named_in_the_error(tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text('{"algo": "mqn-cqr", "run": {}, "config": {}}')
+    (run / "summary.json").write_text("{")
+    code, _, err = run_cli(["plot", str(run)], capsys)
+    one_line(code, err, f"{run / 'summary.json'} is not valid JSON")
+    (run / "summary.json").unlink()
+    (run / "eval.csv").write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
+    code, _, err = run_cli(["plot", str(run)], capsys)
+    one_line(code, err, f"{run / 'eval.csv'} cannot be read as CSV")
+
+
+@pytest.mark.parametrize("command", ["presets", "datasets"])
+def test_argument_free_commands_answer_help(command, capsys):
+    code, out, _ = run_cli([command, "--help"], capsys)
+    assert code == 0 and out.startswith(f"usage: mqncqr {command}")

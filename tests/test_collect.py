@@ -104,3 +104,81 @@ def test_collect_cli_errors(tmp_path, capsys):
     assert main(["collect", "--env", "Hopper-v5", "--level", "medium", "--out",
                  str(tmp_path / "y.hdf5"), "--sac-steps", "0"]) == 2
     assert "train_steps" in capsys.readouterr().err
+
+
+def run_collect_cli(argv, capsys):
+    """`mqncqr collect ARGV` through the CLI entry point: (exit code, stderr)."""
+    try:
+        code = main(["collect", *argv, "--no-progress"])
+    except SystemExit as exit_:
+        code = exit_.code
+    return code, capsys.readouterr().err
+
+
+def assert_one_line_error(code, err, *needles):
+    assert code == 2
+    assert "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1, err
+    for needle in needles:
+        assert needle in err, err
+
+
+@pytest.fixture
+def no_training(monkeypatch):
+    """Bad arguments must be refused before SAC starts."""
+    import mqncqr.collect.pipeline as pipeline
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("SAC training started before the arguments were checked")
+
+    monkeypatch.setattr(pipeline, "train_sac", refuse)
+
+
+@pytest.mark.parametrize("env_id, needles", [
+    ("NoSuch-v5", ("--env", "NoSuch-v5", "unknown environment id", "Hopper-v5")),
+    ("Hoper-v5", ("unknown environment id", "did you mean Hopper-v5")),
+    ("Hopper-v1", ("deprecated environment id", "Hopper-v5")),
+])
+def test_collect_cli_unknown_env_is_one_line(env_id, needles, tmp_path, capsys, no_training):
+    out = tmp_path / "c.hdf5"
+    for level in ("random", "expert"):
+        code, err = run_collect_cli(["--env", env_id, "--level", level, "--size", "10",
+                                     "--sac-steps", "20", "--out", str(out)], capsys)
+        assert_one_line_error(code, err, *needles)
+    assert not out.exists()
+    with pytest.raises(ValueError, match="unknown environment id"):
+        collect("NoSuch-v5", "random", 10, out, TINY, progress=False)
+
+
+def test_collect_cli_discrete_action_space_is_one_line(tmp_path, capsys, no_training):
+    out = tmp_path / "c.hdf5"
+    for level in ("random", "expert"):
+        code, err = run_collect_cli(["--env", "CartPole-v1", "--level", level, "--size", "10",
+                                     "--sac-steps", "20", "--out", str(out)], capsys)
+        assert_one_line_error(code, err, "CartPole-v1", "only continuous (Box) action spaces",
+                              "Discrete(2)")
+    assert not out.exists()
+    with pytest.raises(ValueError, match=r"only continuous \(Box\) action spaces"):
+        collect("CartPole-v1", "random", 10, out, TINY, progress=False)
+
+
+@pytest.mark.parametrize("sub", ["", "sub"])
+def test_collect_cli_work_that_is_a_file_is_one_line(sub, tmp_path, capsys, no_training):
+    afile = tmp_path / "afile"
+    afile.write_bytes(b"keep me")
+    work, out = afile / sub if sub else afile, tmp_path / "c.hdf5"
+    code, err = run_collect_cli(["--env", "Hopper-v5", "--level", "expert", "--size", "10",
+                                 "--sac-steps", "20", "--start-steps", "10", "--eval-every",
+                                 "10", "--checkpoint-every", "10", "--work", str(work),
+                                 "--out", str(out)], capsys)
+    assert_one_line_error(code, err, "--work", str(work), "not a directory")
+    assert afile.read_bytes() == b"keep me" and not out.exists()
+    with pytest.raises(ValueError, match="--work .* not a directory"):
+        collect("Hopper-v5", "medium", 10, out, TINY, work, progress=False)
+    with pytest.raises(ValueError, match="--work .* not a directory"):
+        train_sac(TINY, work, progress=False)
+    # --out inside a file: refused up front too, not after the rollouts
+    code, err = run_collect_cli(["--env", "Hopper-v5", "--level", "random", "--size", "10",
+                                 "--out", str(afile / "c.hdf5")], capsys)
+    assert_one_line_error(code, err, "--out", "not a directory")
+    assert afile.read_bytes() == b"keep me"

@@ -112,6 +112,12 @@ def test_cli_train_writes_run_and_prints_summary(tmp_path, capsys):
     assert summary["algo"] == "mqn-cqr" and summary["dataset"] == "pointmass"
     assert (out / "trajectories.png").stat().st_size > 1000  # the picture of the policy
     assert "trajectories.png" in printed
+    # resuming a finished run has nothing to do: one line, and its files are left alone
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    code = main(["train", "--resume", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and "finished at step 20" in err and len(err.strip().splitlines()) == 1
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
 
 
 def test_presets_apply_in_order_and_reject_unknown():

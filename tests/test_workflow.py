@@ -24,6 +24,7 @@ from mqncqr.train import (
     TrainingInterrupted,
     load_checkpoint,
     load_run,
+    save_checkpoint,
     train,
 )
 
@@ -284,3 +285,39 @@ def test_plot_writes_non_empty_pngs(pointmass_runs, tmp_path, capsys):
     assert sum(n.startswith("trajectories_") for n in names) == 2
     for path in (tmp_path / "fig").iterdir():
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 1000
+
+
+def test_a_checkpoint_that_does_not_fit_the_config_is_refused_by_name(tmp_path):
+    path = tmp_path / "last.msgpack"
+    save_checkpoint(path, {"kernel": np.zeros((4, 16), np.float32)}, {"step": 3})
+    with pytest.raises(ValueError, match=r"last.msgpack: \['kernel'\] has shape \(4, 16\) but "
+                                         r"the run's config.json implies \(4, 32\)"):
+        load_checkpoint(path, {"kernel": np.zeros((4, 32), np.float32)})
+
+
+def test_a_hand_edited_config_of_the_wrong_type_is_malformed(tmp_path):
+    from mqncqr.train import read_run_config
+
+    algo = get_algorithm("mqn-cqr")
+    saved = {"algo": algo.name, "config": dataclasses.asdict(algo.default_config()),
+             "run": dataclasses.asdict(RunArgs(steps=10)), "dataset": {"obs_dim": 3,
+                                                                       "act_dim": 2}}
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    assert read_run_config(tmp_path)[2].steps == 10
+    saved["run"]["steps"] = "abc"
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    with pytest.raises(ValueError, match="config.json is malformed"):
+        read_run_config(tmp_path)
+
+
+def test_atomic_writes_get_the_mode_a_plain_open_would_give(tmp_path):
+    from mqncqr.io import write_json_atomic
+
+    mask = os.umask(0o022)
+    try:
+        write_json_atomic(tmp_path / "a.json", {"x": 1})
+        (tmp_path / "b.txt").write_text("plain")
+    finally:
+        os.umask(mask)
+    assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "b.txt").stat().st_mode & 0o777 == 0o644

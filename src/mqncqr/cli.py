@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 from pathlib import Path
@@ -15,7 +16,7 @@ from typing import Annotated
 import tyro
 
 from mqncqr.data.dataset import DatasetError
-from mqncqr.train import TrainingInterrupted
+from mqncqr.train import TrainingDiverged, TrainingInterrupted
 
 USAGE = """usage: mqncqr COMMAND [options]
 
@@ -154,6 +155,8 @@ def _resume(argv: list[str]) -> int:
                        f"only --steps and --no-progress may be given with it, not {unknown}")
     if not known.out:
         raise CliError("--resume needs --out RUN_DIR, the run to continue")
+    if known.steps is not None and known.steps < 1:
+        raise CliError(f"--steps must be positive, got {known.steps}")
     out = Path(known.out)
     # a run directory, or the parent of the seed directories of a `--seeds` run
     dirs = [out] if (out / "config.json").is_file() else sorted(
@@ -178,6 +181,10 @@ def _resume(argv: list[str]) -> int:
 def cmd_presets(argv: list[str]) -> int:
     from mqncqr.algos.presets import PRESETS
 
+    if argv in (["-h"], ["--help"]):
+        print("usage: mqncqr presets\n\nEvery named preset and the fields it sets "
+              "(apply with mqncqr train --preset NAME ...).")
+        return 0
     if argv:
         raise CliError("`mqncqr presets` takes no arguments")
     for name, overrides in PRESETS.items():
@@ -205,6 +212,12 @@ def cmd_bench(argv: list[str]) -> int:
         raise CliError(f"unknown bench case(s) {unknown}; choose from {list(bench.CASES)}")
     if (args.scan_steps is not None and args.scan_steps < 1) or args.repeats < 1:
         raise CliError("--scan-steps and --repeats must be positive")
+    if not args.cases:
+        raise CliError("--cases needs at least one case")
+    if args.json:  # found out now, not after the first case's minutes
+        parent = Path(args.json).resolve().parent
+        if not parent.is_dir() or not os.access(parent, os.W_OK):
+            raise CliError(f"--json {args.json}: {parent} is not a writable directory")
     ceiling = bench.matmul_ceiling()
     print(f"fp32 matmul ceiling: {ceiling:.1f} GFLOP/s")
     # elementwise work is bound by memory traffic: in cache (4 MB) or main memory (256 MB)
@@ -370,6 +383,10 @@ def cmd_datasets(argv: list[str]) -> int:
     from mqncqr.data.formats import d4rl_root, local_datasets, minari_root, project_root
     from mqncqr.tasks import BUILTIN, get_task
 
+    if argv in (["-h"], ["--help"]):
+        print("usage: mqncqr datasets\n\nThe built-in datasets and the dataset files found "
+              "in the local data folders.")
+        return 0
     if argv:
         raise CliError("`mqncqr datasets` takes no arguments")
     print("built-in (generated on the fly, deterministic given --dataset-seed):")
@@ -411,7 +428,8 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(f"unknown command {command!r}; choose one of {', '.join(COMMANDS)}")
     try:
         return COMMANDS[command](rest)
-    except (CliError, DatasetError, ValueError, FileNotFoundError, PermissionError) as err:
+    except (CliError, DatasetError, ValueError, FileNotFoundError, PermissionError,
+            TrainingDiverged) as err:
         return _fail(str(err))
     except TrainingInterrupted as err:
         print(f"mqncqr: {err}", file=sys.stderr)

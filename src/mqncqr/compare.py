@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from mqncqr.algos import get_algorithm
-from mqncqr.io import write_bytes_atomic, write_json_atomic
+from mqncqr.io import read_json, write_bytes_atomic, write_json_atomic
 from mqncqr.risk import RiskMeasure
 from mqncqr.tasks import get_task
 from mqncqr.train import RunArgs, TrainingInterrupted, train
@@ -73,7 +73,7 @@ def plan(algos, dataset: str, risk: str, seeds, steps: int | None, out,
 
 def _saved_matches(planned: PlannedRun) -> str | None:
     """None if the run directory was made by this plan, else what differs."""
-    saved = json.loads((planned.path / "config.json").read_text())
+    saved = read_json(planned.path / "config.json")
     if saved.get("algo") != planned.algo:
         return f"algorithm {saved.get('algo')!r}"
     if saved.get("config") != json.loads(json.dumps(dataclasses.asdict(planned.config))):
@@ -98,7 +98,7 @@ def status(planned: PlannedRun) -> str:
         raise ValueError(f"{path} holds a run with a different {differs}; use another --out")
     summary = path / "summary.json"
     if summary.is_file():
-        done_steps = json.loads(summary.read_text()).get("steps")
+        done_steps = read_json(summary).get("steps")
         if done_steps != planned.run.steps:
             raise ValueError(f"{path} finished {done_steps} steps but --steps is "
                              f"{planned.run.steps}; use another --out")
@@ -163,7 +163,7 @@ def summarize(runs: list[PlannedRun], risk: str, dataset: str) -> dict:
         group = [p for p in runs if p.algo == name]
         finals = []
         for p in group:
-            summary = json.loads((p.path / "summary.json").read_text())
+            summary = read_json(p.path / "summary.json")
             finals.append(summary["final"])
             per_run.append({"algo": name, "seed": p.seed, "path": str(p.path),
                             "risk": summary["risk"], **{k: summary["final"][k] for k in METRICS},

@@ -8,14 +8,13 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
 from mqncqr.evaluate import worst_fraction_mean
-from mqncqr.io import write_bytes_atomic
+from mqncqr.io import read_json, write_bytes_atomic
 
 
 def _pyplot():
@@ -29,8 +28,11 @@ def _pyplot():
 
 def _read_csv(path: Path) -> dict[str, np.ndarray]:
     """Numeric columns of a CSV (empty cells -> nan)."""
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except (UnicodeDecodeError, csv.Error) as err:
+        raise ValueError(f"{path} cannot be read as CSV: {err}") from None
     if not rows:
         return {}
     out = {}
@@ -50,12 +52,9 @@ class RunRecord:
         config_path = self.path / "config.json"
         if not config_path.is_file():
             raise ValueError(f"{config_path} not found: is {self.path} a run directory?")
-        try:
-            self.config = json.loads(config_path.read_text())
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{config_path} is malformed: {err}") from None
+        self.config = read_json(config_path)
         summary = self.path / "summary.json"
-        self.summary = json.loads(summary.read_text()) if summary.is_file() else None
+        self.summary = read_json(summary) if summary.is_file() else None
         self.progress = _read_csv(self.path / "progress.csv") if (
             self.path / "progress.csv").is_file() else {}
         self.evals = _read_csv(self.path / "eval.csv") if (

@@ -26,7 +26,7 @@ from flax import serialization
 from mqncqr.algos import Algorithm
 from mqncqr.data.dataset import Batch, TransitionDataset
 from mqncqr.evaluate import EVAL_KEYS, evaluate
-from mqncqr.io import write_bytes_atomic, write_json_atomic
+from mqncqr.io import read_json, write_bytes_atomic, write_json_atomic
 
 PROGRESS_COLUMNS = ("step", "critic_loss", "actor_loss", "crossing_ratio", "z_low", "z_mean",
                     "z_high", "q_data", "q_random")
@@ -84,6 +84,9 @@ class RunArgs:
             raise ValueError("--eval-every must be >= 0 and --eval-episodes positive")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"--seeds repeats a seed: {list(self.seeds)}")
+        for seed in (self.seed, *self.seeds):
+            if not 0 <= seed < 2**32:
+                raise ValueError(f"seeds must lie in [0, 2**32), got {seed}")
         if self.dataset_size is not None and self.dataset_size < 1:
             raise ValueError(f"--dataset-size must be positive, got {self.dataset_size}")
 
@@ -112,12 +115,18 @@ def make_train_chunk(algo: Algorithm, config, num_updates: int, num_seeds: int |
     return jax.jit(chunk)
 
 
-def prepare_run_dir(out: str | Path) -> Path:
-    """Create the run directory; refuse a non-empty one so nothing is overwritten."""
+def check_run_dir(out: str | Path) -> Path:
+    """Refuse an output directory that exists and is not empty (nothing is overwritten)."""
     path = Path(out)
     if path.exists() and (not path.is_dir() or any(path.iterdir())):
         raise ValueError(f"output directory {path} exists and is not empty; choose another "
                          "--out, or add --resume to continue the run in it")
+    return path
+
+
+def prepare_run_dir(out: str | Path) -> Path:
+    """Create the run directory; refuse a non-empty one so nothing is overwritten."""
+    path = check_run_dir(out)
     try:
         (path / "checkpoints").mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -158,6 +167,10 @@ class _CsvLog:
 
 class TrainingInterrupted(Exception):
     """Ctrl-C during training: a checkpoint was saved; the message says how to resume."""
+
+
+class TrainingDiverged(FloatingPointError):
+    """A block of updates gave non-finite metrics; the message says what is kept."""
 
 
 class _StopOnSigint:
@@ -210,7 +223,22 @@ def load_checkpoint(path: Path, template):
         loop = dict(raw["loop"])
     except Exception as err:  # msgpack and flax raise several types on damaged input
         raise ValueError(f"{path} cannot be read: {err}") from None
+    # flax restores whatever shapes the file holds: a config.json edited after the run (a
+    # hidden size, say) must be refused here, not crash deep inside the network
+    for (where, want), got in zip(jax.tree_util.tree_flatten_with_path(template)[0],
+                                  jax.tree.leaves(state), strict=True):
+        if np.shape(want) != np.shape(got):
+            raise ValueError(f"{path}: {jax.tree_util.keystr(where)} has shape {np.shape(got)}"
+                             f" but the run's config.json implies {np.shape(want)}")
     return state, loop
+
+
+def load_checkpoint_step(path: Path):
+    """The step a checkpoint was saved at (None if it cannot be read)."""
+    try:
+        return int(serialization.msgpack_restore(path.read_bytes())["loop"]["step"])
+    except Exception:  # a damaged file: the caller only reports the step
+        return None
 
 
 class _RunHost:
@@ -223,7 +251,7 @@ class _RunHost:
         self.resume = resume
         if not resume:
             self.out = prepare_run_dir(self.out)
-        elif json.loads((self.out / "config.json").read_text())["dataset"].get(
+        elif read_json(self.out / "config.json")["dataset"].get(
                 "fingerprint") != fingerprint:
             raise ValueError(f"{self.out}: the dataset differs from the one the run started with")
         record = {
@@ -241,10 +269,17 @@ class _RunHost:
         self.last_eval = None
 
     def restore(self, template):
-        state, self.loop = load_checkpoint(self.out / "checkpoints" / "last.msgpack", template)
+        last = self.out / "checkpoints" / "last.msgpack"
+        if not last.is_file():
+            raise ValueError(f"{self.out} has no checkpoint to resume from (the run stopped "
+                             "before its first one): remove it or choose another --out")
+        state, self.loop = load_checkpoint(last, template)
         if self.loop["step"] > self.run.steps:
             raise ValueError(f"{self.out} is already at step {self.loop['step']} > --steps "
                              f"{self.run.steps}")
+        if self.loop["step"] == self.run.steps and (self.out / "summary.json").is_file():
+            raise ValueError(f"{self.out} finished at step {self.run.steps} (summary.json "
+                             "kept); pass --steps with more to train it longer")
         return state
 
     def open(self):
@@ -262,14 +297,18 @@ class _RunHost:
         if self.progress_log is None:
             extra = [k for k in sorted(metrics) if k not in PROGRESS_COLUMNS]
             self.progress_log = _CsvLog(self.out / "progress.csv", PROGRESS_COLUMNS + tuple(extra))
-        self.progress_log.write(dict(metrics, step=done))
+        self.progress_log.write(dict(metrics, step=done))  # the diverged row too: the record
+        bad = [k for k, v in metrics.items() if not np.isfinite(v)]
+        if bad:
+            last = self.out / "checkpoints" / "last.msgpack"
+            kept = (f"checkpoints/last.msgpack (step {load_checkpoint_step(last)}) is kept"
+                    if last.is_file() else "no checkpoint had been saved yet")
+            raise TrainingDiverged(f"{self.out}: training diverged, non-finite {', '.join(bad)} "
+                                   f"at step {done}; {kept}. Lower the learning rates or check "
+                                   "the scale of the dataset's rewards")
         if self.writer is not None:
             for k, v in metrics.items():
                 self.writer.add_scalar(f"train/{k}", v, done)
-        if not all(np.isfinite(v) for v in metrics.values()):
-            bad = [k for k, v in metrics.items() if not np.isfinite(v)]
-            raise FloatingPointError(f"{self.out}: non-finite metrics at step {done}: {bad}; "
-                                     "the last good checkpoint is kept")
 
     def evaluate(self, state, policy, env, task, done: int) -> None:
         self.last_eval = evaluate(env, policy, self.run.eval_episodes, self.run.seed + done,
@@ -349,6 +388,9 @@ def train_seeds(algo: Algorithm, config, runs: list[RunArgs], dataset: Transitio
     run = runs[0]
     multi = len(runs) > 1
     fingerprint = dataset_fingerprint(dataset)
+    if not resume:  # every seed's directory is checked before any is created
+        for out in outs:
+            check_run_dir(out)
     hosts = [_RunHost(algo, config, r, dataset, o, resume, fingerprint,
                       tuple(seeds) if multi else ()) for r, o in zip(runs, outs, strict=True)]
     key_pairs = [jax.random.split(jax.random.PRNGKey(s)) for s in seeds]
@@ -470,7 +512,9 @@ def read_run_config(run_dir: str | Path):
         run = RunArgs(**{**saved["run"], "preset": tuple(saved["run"].get("preset", ())),
                          "seeds": tuple(saved["run"].get("seeds", ()))})
         dims = saved["dataset"]["obs_dim"], saved["dataset"]["act_dim"]
-    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        run.validate()  # a hand-edited value of the wrong type fails here, not later
+        config.validate()
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as err:
         raise ValueError(f"{config_path} is malformed: {err}") from None
     return algo, config, run, dims
 

@@ -133,8 +133,8 @@ class MQNCQRConfig:
     """Most blocks of the batch for the critic's prediction and TD-target passes (1: off):
     each block's activations stay in cache and, under differentiation, its forward is
     recomputed in the backward pass instead of stored. Same math, half the memory; on a
-    2-core CPU 8 blocks gained 12% on `mqn-cqr-cql-fast` and 6% on `mqn-cqr-paper` but lost
-    8% on `mqn-cqr-cql` (docs/performance.md), so it is off by default."""
+    2-core CPU a paired A/B put 8 blocks within -6% to +3% of none on the bench cases
+    (docs/performance.md), so it is off by default."""
     penalty_chunks: int = 1
     """Evaluate the penalty's sampled actions in this many chunks, recomputed in the backward
     pass (must divide 3 x num_penalty_actions for `cql`): same math, far less memory."""
@@ -158,6 +158,12 @@ class MQNCQRConfig:
                                "kappa", "alpha"),
                      unit=("gamma",), rates=("target_update_rate",))
         RiskMeasure.parse(self.risk)
+        actions = 3 * self.num_penalty_actions
+        if self.penalty_chunks > 1 and (self.penalty != "cql" or actions % self.penalty_chunks):
+            raise ValueError(f"penalty_chunks={self.penalty_chunks} must divide the cql "
+                             f"penalty's 3 x num_penalty_actions = {actions} sampled actions"
+                             + ("" if self.penalty == "cql" else
+                                f" (penalty={self.penalty!r} has none to chunk)"))
 
     @property
     def critic_net(self) -> Critic:

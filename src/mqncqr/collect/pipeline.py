@@ -18,6 +18,7 @@ import numpy as np
 
 from mqncqr.collect.sac import (
     SACConfig,
+    check_work_dir,
     episode_seed,
     load_policy,
     make_env,
@@ -86,10 +87,15 @@ def collect(env_id: str, level: str, size: int, out: str | Path, config: SACConf
     out = Path(out)
     if out.exists():
         raise ValueError(f"{out} exists; choose another --out (nothing is overwritten)")
+    check_work_dir(out, "--out")  # its folder must be (or become) a directory
     config = dataclasses.replace(config, env_id=env_id)
-    work = Path(work) if work else out.parent / (
-        f".sac-{env_id}-seed{config.seed}-steps{config.train_steps}")
-    env = make_env(env_id)
+    if work:
+        work = check_work_dir(work, "--work")
+    else:
+        work = out.parent / f".sac-{env_id}-seed{config.seed}-steps{config.train_steps}"
+        if level != "random":  # only the SAC levels use it
+            check_work_dir(work, "the SAC work directory (default of --work)")
+    env = make_env(env_id)  # unknown ids, discrete actions: ValueError before any training
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     actor, sample, _ = policy_functions(act_dim, config.hidden)
     meta = {"env_id": env_id, "level": level, "size": size, "seed": config.seed,

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+import warnings
 from pathlib import Path
 
 import jax
@@ -72,14 +73,80 @@ class SACConfig:
                              diagnostics_batch=0, alpha=1.0)
 
 
-def make_env(env_id: str):
-    import gymnasium as gym
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
 
-    env = gym.make(env_id)
-    low, high = env.action_space.low, env.action_space.high
+
+def _array_text(x: np.ndarray) -> str:
+    return np.array2string(np.asarray(x), max_line_width=10**9, separator=", ", threshold=8)
+
+
+_GYM_WARNINGS: set = set()  # each of gymnasium's warnings once, as its own default filter does
+
+
+def make_env(env_id: str):
+    """The Gymnasium env, checked: a flat Box observation and a Box action in [-1, 1].
+
+    Unknown ids and unsupported spaces raise ValueError with a one-line message (SPEC 7).
+    """
+    import difflib
+
+    import gymnasium as gym
+    from gymnasium import error as gym_error
+
+    # gymnasium's own warnings are shown only for an env that is made (one error line else)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            env = gym.make(env_id)
+        except gym_error.DeprecatedEnv as err:
+            raise ValueError(f"--env {env_id!r}: deprecated environment id "
+                             f"({_one_line(err)})") from None
+        except gym_error.UnregisteredEnv as err:
+            close = difflib.get_close_matches(env_id, list(gym.registry), n=3, cutoff=0.6)
+            hint = (f"; did you mean {', '.join(close)}?" if close else
+                    "; e.g. Hopper-v5, HalfCheetah-v5, Walker2d-v5")
+            raise ValueError(f"--env {env_id!r}: unknown environment id ({_one_line(err)})"
+                             f"{hint}") from None
+        except gym_error.Error as err:
+            raise ValueError(f"--env {env_id!r}: cannot make this environment: "
+                             f"{_one_line(err)}") from None
+    for w in caught:
+        seen = (str(w.message), w.category, w.filename, w.lineno)
+        if seen not in _GYM_WARNINGS:
+            _GYM_WARNINGS.add(seen)
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    action_space, obs_space = env.action_space, env.observation_space
+    if not isinstance(action_space, gym.spaces.Box):
+        env.close()
+        raise ValueError(f"--env {env_id}: only continuous (Box) action spaces are supported, "
+                         f"but its action space is {_one_line(action_space)}")
+    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        env.close()
+        raise ValueError(f"--env {env_id}: only flat (1-D Box) observation spaces are "
+                         f"supported, but its observation space is {_one_line(obs_space)}")
+    low, high = action_space.low, action_space.high
     if not (np.allclose(low, -1) and np.allclose(high, 1)):
-        raise ValueError(f"{env_id}: actions must lie in [-1, 1], got [{low}, {high}]")
+        env.close()
+        raise ValueError(f"--env {env_id}: actions must lie in [-1, 1], got low "
+                         f"{_array_text(low)}, high {_array_text(high)}")
     return env
+
+
+def check_work_dir(work: str | Path, name: str = "--work") -> Path:
+    """`work` must be a directory or creatable as one: no part of it may be a file.
+
+    Raises ValueError naming `name` (the option) otherwise; checked before any training.
+    """
+    work = Path(work)
+    for path in (work, *work.parents):
+        if path.exists() or path.is_symlink():
+            if not path.is_dir():
+                what = "is" if path == work else f"lies under {path}, which is"
+                raise ValueError(f"{name} {work} {what} not a directory; choose another "
+                                 "path")
+            break
+    return work
 
 
 def episode_seed(seed: int, episode: int) -> int:
@@ -200,7 +267,7 @@ def train_sac(config: SACConfig, work: str | Path, progress: bool = True, stop=N
     checkpoint and raises KeyboardInterrupt.
     """
     config.validate()
-    work = Path(work)
+    work = check_work_dir(work)
     (work / "policies").mkdir(parents=True, exist_ok=True)
     record_path = work / "sac.json"
     if record_path.is_file():
