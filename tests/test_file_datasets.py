@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 
 from mqncqr.cli import main
-from mqncqr.data.formats import read_hdf5_arrays
+from mqncqr.data.dataset import DatasetError
+from mqncqr.data.formats import METADATA_ATTR, read_hdf5_arrays
+from mqncqr.data.relabel import relabel
 
 
 def _random_hopper_file(path, steps=600, seed=0):
@@ -74,6 +76,38 @@ def test_relabel_never_overwrites(relabelled, capsys):
     assert {p: _digest(p) for p in (src, out)} == before
 
 
+def test_relabel_refuses_an_already_relabelled_file(relabelled, capsys):
+    root, _, out = relabelled
+    again = root / "hopper_random_risky_twice.hdf5"
+    before = _digest(out)
+    argv = ["relabel", str(out), "--task", "hopper", "--variant", "paper", "--out", str(again)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert str(out) in err and "already relabelled" in err, err
+    assert "task hopper, variant official, seed 3" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+    assert not again.exists() and _digest(out) == before
+    arrays, meta = read_hdf5_arrays(out)  # the library refuses too, given the metadata
+    with pytest.raises(DatasetError, match="already relabelled") as info:
+        relabel(arrays, "hopper", metadata=meta, source=str(out))
+    assert str(out) in str(info.value)
+
+
+def test_malformed_metadata_is_refused_by_train_and_relabel(tmp_path, capsys):
+    path = _random_hopper_file(tmp_path / "hopper_list-meta.hdf5", steps=50)
+    with h5py.File(path, "a") as f:
+        f.attrs[METADATA_ATTR] = "[1, 2]"  # valid JSON, not an object
+    before = _digest(path)
+    for argv in (["train", "--algo", "bc", "--dataset", str(path), "--steps", "1",
+                  "--out", str(tmp_path / "run")],
+                 ["relabel", str(path), "--task", "hopper", "--out", str(tmp_path / "r.hdf5")]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert str(path) in err and "malformed metadata" in err and "Traceback" not in err
+        assert len(err.strip().splitlines()) == 1, err
+    assert _digest(path) == before and not (tmp_path / "r.hdf5").exists()
+
+
 def test_train_on_a_relabelled_file_evaluates_on_the_risky_env(relabelled, capsys):
     root, _, out = relabelled
     run = root / "run"
@@ -131,3 +165,26 @@ def test_datasets_lists_local_files(relabelled, monkeypatch, capsys, tmp_path):
     assert "pointmass" in text and "two-paths" in text
     assert f"{out}  600 rows  env: Hopper-v5, stochastic official" in text
     assert "broken.hdf5  unreadable" in text
+
+
+def test_datasets_reports_malformed_files_on_their_line(monkeypatch, capsys, tmp_path):
+    root = tmp_path / "files"
+    root.mkdir()
+    group = _random_hopper_file(root / "hopper_group.hdf5", steps=20)
+    with h5py.File(group, "a") as f:
+        rewards = f["rewards"][()]
+        del f["rewards"]
+        f.create_group("rewards").create_dataset("r", data=rewards)
+    listed = _random_hopper_file(root / "hopper_list.hdf5", steps=20)
+    with h5py.File(listed, "a") as f:
+        f.attrs[METADATA_ATTR] = "[1, 2]"
+    _random_hopper_file(root / "hopper_fine.hdf5", steps=20)
+    monkeypatch.setenv("MQNCQR_DATA_DIR", str(root))
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "none"))
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "none2"))
+    assert main(["datasets"]) == 0
+    out, err = capsys.readouterr()
+    assert "Traceback" not in err
+    assert f"{group}  unreadable: 'rewards' is a group" in out
+    assert f"{listed}  unreadable: malformed metadata" in out
+    assert f"{root / 'hopper_fine.hdf5'}  20 rows  env: Hopper-v5" in out

@@ -9,9 +9,10 @@ import h5py
 import numpy as np
 import pytest
 
-from mqncqr.data.dataset import DatasetError
+from mqncqr.data.dataset import DatasetError, from_transitions
 from mqncqr.data.formats import (
     METADATA_ATTR,
+    describe_hdf5,
     episode_returns,
     load_dataset_file,
     load_hdf5,
@@ -110,6 +111,18 @@ def _bad_files(tmp_path):
     case("flags_not_binary", dict(a, terminals=a["terminals"] * 2))
     case("no_episode_ends", {k: v for k, v in a.items() if k != "timeouts"})
     case("metadata_not_json", a, attrs={METADATA_ATTR: "{not json"})
+    # finite in float64, inf once cast to the float32 every trainer uses
+    case("overflows_float32", dict(a, rewards=np.where(np.arange(8) == 6, 1e39,
+                                                       a["rewards"].astype(np.float64))))
+    case("complex_rewards", dict(a, rewards=(a["rewards"] + 1j).astype(np.complex64)))
+    case("complex_observations", dict(a, observations=a["observations"].astype(np.complex128)))
+    case("complex_actions", dict(a, actions=(a["actions"] + 0j).astype(np.complex64)))
+    case("metadata_not_an_object", a, attrs={METADATA_ATTR: "[1, 2]"})
+    case("metadata_stochastic_not_an_object", a,
+         attrs={METADATA_ATTR: '{"stochastic": "official"}'})
+    case("rewards_is_a_group", {k: v for k, v in a.items() if k != "rewards"})
+    with h5py.File(cases["rewards_is_a_group"], "a") as f:
+        f.create_group("rewards").create_dataset("r", data=a["rewards"])
     good = _write(tmp_path / "good.hdf5", a).read_bytes()
     case("truncated", raw=good[: len(good) // 2])
     case("corrupt", raw=bytes(np.random.default_rng(0).integers(0, 256, 4096, np.uint8)))
@@ -128,6 +141,13 @@ EXPECTED = {
     "flags_not_binary": ["'terminals'", "0/1"],
     "no_episode_ends": ["timeouts", "next_observations"],
     "metadata_not_json": [METADATA_ATTR, "JSON"],
+    "overflows_float32": ["'rewards'", "float32 range", "first: [6]"],
+    "complex_rewards": ["'rewards'", "real numbers", "complex64"],
+    "complex_observations": ["'observations'", "real numbers", "complex128"],
+    "complex_actions": ["'actions'", "real numbers", "complex64"],
+    "metadata_not_an_object": ["malformed", METADATA_ATTR, "JSON object", "list"],
+    "metadata_stochastic_not_an_object": ["malformed", METADATA_ATTR, "'stochastic'"],
+    "rewards_is_a_group": ["'rewards'", "group"],
     "truncated": ["not a readable HDF5 file"],
     "corrupt": ["not a readable HDF5 file"],
     "text": ["not a readable HDF5 file"],
@@ -145,6 +165,35 @@ def test_each_bad_file_gets_its_message_and_is_left_untouched(tmp_path, name):
     for needle in EXPECTED[name]:
         assert needle in message, (needle, message)
     assert _digest(path) == before
+
+
+@pytest.mark.parametrize("name,needle", [
+    ("rewards_is_a_group", "'rewards' is a group"),
+    ("metadata_not_an_object", "must be a JSON object"),
+    ("metadata_stochastic_not_an_object", "'stochastic' must be an object"),
+    ("metadata_not_json", "not valid JSON"),
+    ("text", ""),
+])
+def test_describe_reports_a_malformed_file_instead_of_raising(tmp_path, name, needle):
+    path = _bad_files(tmp_path)[name]
+    before = _digest(path)
+    info = describe_hdf5(path)  # what `mqncqr datasets` lists: it must never raise
+    assert info["path"] == str(path) and info["rows"] is None
+    assert info["problem"] and needle in info["problem"], info
+    assert _digest(path) == before
+
+
+def test_in_memory_data_that_overflows_float32_or_is_complex_is_rejected():
+    a = _arrays()
+    data = dict(a, next_observations=a["observations"])
+    big = dict(data, rewards=np.full(8, 1e39))
+    with pytest.raises(DatasetError, match=r"mem: 'rewards' has values beyond the float32"):
+        from_transitions(big, source="mem")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no ComplexWarning: it is refused before any cast
+        with pytest.raises(DatasetError, match=r"mem: 'next_observations' must hold real"):
+            from_transitions(dict(data, next_observations=data["observations"] + 1j),
+                             source="mem")
 
 
 def test_missing_file(tmp_path):

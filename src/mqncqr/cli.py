@@ -369,7 +369,8 @@ def cmd_relabel(argv: list[str]) -> int:
         raise CliError(f"{out} exists; relabel never overwrites a file (choose another --out)")
     arrays, metadata = read_hdf5_arrays(src)
     check_arrays(arrays, str(src))
-    result = relabel(arrays, args.task, args.variant, args.seed, source=str(src))
+    result = relabel(arrays, args.task, args.variant, args.seed, source=str(src),
+                     metadata=metadata)
     meta = dict(metadata, env_id=ENV_IDS[args.task], stochastic=result.metadata,
                 relabelled_from=str(src))
     save_hdf5(out, result.data, meta)

@@ -23,15 +23,34 @@ class DatasetError(ValueError):
     """A dataset that cannot be used; the message names the source, the key and the problem."""
 
 
+def check_real(value: np.ndarray, key: str, source: str) -> None:
+    """DatasetError unless `value` holds real numbers (bool, int or float; not complex, not
+    strings or objects): a cast to float32 would drop an imaginary part silently."""
+    if value.dtype.kind not in "biuf":
+        raise DatasetError(f"{source}: '{key}' must hold real numbers, got dtype "
+                           f"{value.dtype}")
+
+
 def check_finite(value: np.ndarray, key: str, source: str) -> None:
-    """DatasetError naming the rows of `value` [T, ...] that hold NaN or inf."""
+    """DatasetError naming the rows of `value` [T, ...] that hold NaN or inf, or values that
+    are finite but overflow float32 (|x| > 3.4e38), the precision every trainer uses."""
+    check_real(value, key, source)
     if value.size == 0:
         return
-    bad = ~np.isfinite(value.reshape(len(value), -1).astype(np.float64)).all(axis=1)
+    flat = value.reshape(len(value), -1)
+    bad = ~np.isfinite(flat.astype(np.float64)).all(axis=1)
     if bad.any():
         rows = np.flatnonzero(bad)
         raise DatasetError(f"{source}: '{key}' has NaN or inf in {len(rows)} rows "
                            f"(first: {rows[:5].tolist()})")
+    with np.errstate(over="ignore"):
+        big = ~np.isfinite(flat.astype(np.float32)).all(axis=1)
+    if big.any():
+        rows = np.flatnonzero(big)
+        raise DatasetError(f"{source}: '{key}' has values beyond the float32 range (|x| > "
+                           f"{np.finfo(np.float32).max:.3g}; largest "
+                           f"{np.abs(flat.astype(np.float64)).max():.3g}) in {len(rows)} rows "
+                           f"(first: {rows[:5].tolist()}); they become inf in training")
 
 
 def check_action_box(actions: np.ndarray, source: str) -> None:

@@ -24,6 +24,7 @@ from mqncqr.data.dataset import (
     TransitionDataset,
     check_action_box,
     check_finite,
+    check_real,
 )
 
 REQUIRED = ("observations", "actions", "rewards", "terminals")
@@ -38,10 +39,38 @@ def _h5py():
     return h5py
 
 
+def decode_metadata(raw) -> dict:
+    """The value of the metadata attribute -> its dict.
+
+    Raises ValueError, with a message that does not name the file, when it is not a JSON
+    object or when a key the readers rely on has the wrong type (`env_id`: a string,
+    `stochastic`: an object).
+    """
+    if isinstance(raw, np.ndarray) and raw.ndim == 0:
+        raw = raw.item()
+    if not isinstance(raw, (str, bytes)):
+        raise ValueError(f"malformed metadata attribute '{METADATA_ATTR}': not a string "
+                         f"(got {type(raw).__name__})")
+    try:
+        metadata = json.loads(raw.decode() if isinstance(raw, bytes) else raw)
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"malformed metadata attribute '{METADATA_ATTR}': not valid JSON "
+                         f"({err})") from None
+    if not isinstance(metadata, dict):
+        raise ValueError(f"malformed metadata attribute '{METADATA_ATTR}': must be a JSON "
+                         f"object, got a {type(metadata).__name__}")
+    for key, kind, name in (("env_id", str, "a string"), ("stochastic", dict, "an object")):
+        if metadata.get(key) is not None and not isinstance(metadata[key], kind):
+            raise ValueError(f"malformed metadata attribute '{METADATA_ATTR}': '{key}' must "
+                             f"be {name}, got {metadata[key]!r:.40}")
+    return metadata
+
+
 def read_hdf5_arrays(path: str | Path) -> tuple[dict, dict]:
     """The D4RL keys of an HDF5 file as numpy arrays, plus the project's metadata if any.
 
-    Raises DatasetError for a missing, unreadable, truncated or non-HDF5 file.
+    Raises DatasetError for a missing, unreadable, truncated or non-HDF5 file, a key that
+    is a group, or malformed metadata (see `decode_metadata`).
     """
     path = Path(path)
     if not path.is_file():
@@ -57,12 +86,10 @@ def read_hdf5_arrays(path: str | Path) -> tuple[dict, dict]:
                     arrays[key] = np.asarray(f[key][()])
             metadata = {}
             if METADATA_ATTR in f.attrs:
-                raw = f.attrs[METADATA_ATTR]
                 try:
-                    metadata = json.loads(raw.decode() if isinstance(raw, bytes) else raw)
-                except (json.JSONDecodeError, UnicodeDecodeError) as err:
-                    raise DatasetError(f"{path}: metadata attribute '{METADATA_ATTR}' is not "
-                                       f"valid JSON ({err})") from None
+                    metadata = decode_metadata(f.attrs[METADATA_ATTR])
+                except ValueError as err:
+                    raise DatasetError(f"{path}: {err}") from None
     except DatasetError:
         raise
     except (OSError, KeyError, ValueError, TypeError) as err:
@@ -89,9 +116,8 @@ def check_arrays(arrays: dict, source: str) -> int:
         if len(value) != n:
             raise DatasetError(f"{source}: '{key}' has {len(value)} rows, 'observations' "
                                f"has {n}")
-        if not np.issubdtype(value.dtype, np.number) and value.dtype != bool:
-            raise DatasetError(f"{source}: '{key}' is not numeric (dtype {value.dtype})")
-        check_finite(value, key, source)
+        check_real(value, key, source)  # not strings, not complex
+        check_finite(value, key, source)  # also values that overflow float32
     for key in ("terminals", "timeouts"):
         if key in arrays and not np.isin(arrays[key], (0, 1)).all():
             raise DatasetError(f"{source}: '{key}' must hold 0/1 flags")
@@ -256,15 +282,25 @@ def project_root() -> Path:
 
 
 def describe_hdf5(path: Path) -> dict:
-    """Rows and env id of an HDF5 dataset without reading its arrays."""
+    """Rows and env id of an HDF5 dataset without reading its arrays.
+
+    Never raises for a bad file: what is wrong with it goes into `problem` (without the
+    file name, which is `path`).
+    """
     h5py = _h5py()
     try:
         with h5py.File(path, "r") as f:
-            rows = int(f["rewards"].shape[0]) if "rewards" in f else None
+            rows = None
+            if "rewards" in f:
+                rewards = f["rewards"]
+                if not isinstance(rewards, h5py.Dataset):
+                    raise ValueError("'rewards' is a group, expected an array")
+                if len(rewards.shape) != 1:
+                    raise ValueError(f"'rewards' must have rank 1, got shape {rewards.shape}")
+                rows = int(rewards.shape[0])
             meta = {}
             if METADATA_ATTR in f.attrs:
-                raw = f.attrs[METADATA_ATTR]
-                meta = json.loads(raw.decode() if isinstance(raw, bytes) else raw)
+                meta = decode_metadata(f.attrs[METADATA_ATTR])
     except (OSError, KeyError, ValueError, TypeError) as err:
         return {"path": str(path), "rows": None, "env_id": None, "problem": str(err)}
     return {"path": str(path), "rows": rows, "env_id": meta.get("env_id") or infer_env_id(path),

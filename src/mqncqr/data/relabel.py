@@ -177,13 +177,33 @@ def risky_events(data: Mapping, task: str, params: RiskyParams) -> dict[str, np.
     return {"risky": risky, "forward": np.zeros(n), "known": known}
 
 
+RELABEL_KEYS = ("stochastic", "relabelled_from")  # what `mqncqr relabel` adds to the metadata
+
+
+def check_not_relabelled(metadata: Mapping, source: str) -> None:
+    """DatasetError when `metadata` (a file's project metadata) records a relabelling: a
+    second relabel would stack its penalties on the first one's and replace its record."""
+    if not any(metadata.get(k) for k in RELABEL_KEYS):
+        return
+    record = metadata.get("stochastic")
+    record = record if isinstance(record, Mapping) else {}
+    what = ", ".join(f"{k} {record[k]}" for k in ("task", "variant", "seed") if k in record)
+    origin = metadata.get("relabelled_from")
+    raise DatasetError(f"{source}: already relabelled ({what or 'stochastic rewards'}"
+                       f"{f', from {origin}' if origin else ''}); relabelling it again would "
+                       "stack the penalties, so relabel the original file instead")
+
+
 def relabel(data: Mapping, task: str, variant: str = "official", seed: int = 0,
-            params: RiskyParams | None = None, source: str = "<memory>") -> RelabelResult:
+            params: RiskyParams | None = None, source: str = "<memory>",
+            metadata: Mapping | None = None) -> RelabelResult:
     """Relabel `rewards` with the risky event of (task, variant), or of `params` when given.
 
     Returns a new dict with every input key (arrays copied; only `rewards` differ, same
-    dtype), the risky/penalized flags, and metadata. Raises DatasetError on bad input.
+    dtype), the risky/penalized flags, and metadata. Raises DatasetError on bad input, and
+    when `metadata` (the input file's project metadata) records a relabelling already.
     """
+    check_not_relabelled(metadata or {}, source)
     params, label = _resolve(task, variant, params, source)
     n = validate(data, task, source)
     events = risky_events(data, task, params)
