@@ -25,19 +25,20 @@ def run_cli(argv, capsys):
     (["train", "--steps", "0"], "--steps must be positive"),
     (["train", "--steps", "-5"], "--steps must be positive"),
     (["train", "--preset", "nope"], "unknown preset"),
-    (["train", "--anchor", "middle"], "anchor"),
+    (["train", "--anchor", "middle"], "anchor='middle'"),
     (["frobnicate"], "unknown command"),
+    # what tyro parses: its boxed panels become one line too
+    (["train", "--steps", "abc"], "Error parsing --steps: invalid literal"),
+    (["train", "--bogus-flag"], "Unrecognized options: --bogus-flag"),
+    (["train", "--seeds", "1", "abc"], "['1', 'abc']"),
 ])
 def test_bad_arguments_exit_2_with_one_line(argv, needle, capsys):
     code, _, err = run_cli(argv, capsys)
     assert code == 2
-    assert "Traceback" not in err
-    if needle != "anchor":  # tyro words its own choice errors
-        lines = [line for line in err.strip().splitlines() if line.strip()]
-        assert len(lines) == 1, err
-        assert needle in err
-    else:
-        assert "middle" in err
+    assert "Traceback" not in err and "│" not in err
+    lines = [line for line in err.strip().splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    assert needle in err
 
 
 def test_non_empty_output_directory_is_refused_and_untouched(tmp_path, capsys):

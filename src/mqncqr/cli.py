@@ -6,7 +6,9 @@ Bad input gets one line on stderr and exit status 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import io
 import os
 import sys
 import time
@@ -42,6 +44,36 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message):
         raise CliError(f"{self.prog}: {message} (see {self.prog} --help)")
+
+
+_BOX = "│╭╮╰╯─┃━┏┓┗┛"
+
+
+def _tyro_cli(command, argv: list[str], prog: str, description: str):
+    """tyro.cli, with its boxed error panel (5-13 lines) turned into one line (CliError)."""
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            parsed = tyro.cli(command, args=argv, prog=prog, description=description)
+    except SystemExit as exit_:
+        if exit_.code in (0, None):  # --help
+            sys.stderr.write(captured.getvalue())
+            raise
+        # the panel (box characters on a terminal, ASCII elsewhere): a title, then the
+        # message, wrapped over lines, up to a rule
+        lines = [line.strip(_BOX + " ") for line in captured.getvalue().splitlines()
+                 if line.strip()]
+        first = []
+        for line in lines[1:]:  # after the title
+            if set(line) <= set("-─━ "):  # a rule ("" once its box characters are gone)
+                if first:
+                    break
+                continue
+            first.append(line)
+        message = " ".join(first) or "invalid arguments"
+        raise CliError(f"{message} (see {prog} --help)") from None
+    sys.stderr.write(captured.getvalue())  # warnings of a successful parse
+    return parsed
 
 
 def _fail(message: str) -> int:
@@ -83,8 +115,8 @@ def cmd_train(argv: list[str]) -> int:
          dataclasses.field(default_factory=lambda: config)),
     ]
     command = dataclasses.make_dataclass("TrainCommand", fields)
-    parsed = tyro.cli(command, args=argv, prog="mqncqr train",
-                      description=f"Train {algo.name}: {algo.description}.")
+    parsed = _tyro_cli(command, argv, "mqncqr train",
+                       f"Train {algo.name}: {algo.description}.")
     run, config = parsed.run, parsed.config
     run.validate()
     config.validate()
@@ -438,6 +470,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("mqncqr: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader left (mqncqr ... | head): not an error
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no flush error
+        return 0
 
 
 if __name__ == "__main__":
