@@ -93,8 +93,10 @@ def one_line(code, err, needle):
 
 def test_a_diverging_run_stops_with_one_line_that_says_what_is_kept(tmp_path, capsys):
     out = tmp_path / "div"
-    code, _, err = run_cli(["train", "--steps", "20", "--scan-steps", "10", "--eval-every", "0",
-                            "--critic-lr", "1e30", "--out", str(out), *TINY], capsys)
+    # behaviour cloning: the cheapest update to compile, driven to inf by its learning rate
+    code, _, err = run_cli(["train", "--algo", "bc", "--steps", "20", "--scan-steps", "10",
+                            "--eval-every", "0", "--actor-lr", "1e30", "--actor-hidden", "16",
+                            "--batch-size", "16", "--no-progress", "--out", str(out)], capsys)
     one_line(code, err, "training diverged")
     assert "no checkpoint had been saved yet" in err
     assert (out / "progress.csv").read_text().count("\n") == 2  # header + the diverged row
@@ -142,6 +144,11 @@ def test_a_corrupt_json_file_is_named_in_the_error(tmp_path, capsys):
     (run / "eval.csv").write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
     code, _, err = run_cli(["plot", str(run)], capsys)
     one_line(code, err, f"{run / 'eval.csv'} cannot be read as CSV")
+    (run / "eval.csv").write_text("step,mean_return\n10,nan\n20,nan\n")  # a diverged run
+    (run / "progress.csv").write_text("step,critic_loss,z_low,z_mean,z_high,crossing_ratio\n"
+                                      "10,nan,nan,nan,nan,nan\n")
+    code, _, err = run_cli(["plot", str(run)], capsys)
+    one_line(code, err, "nothing to plot")
 
 
 @pytest.mark.parametrize("command", ["presets", "datasets"])

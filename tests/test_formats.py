@@ -199,6 +199,9 @@ def test_in_memory_data_that_overflows_float32_or_is_complex_is_rejected():
 def test_missing_file(tmp_path):
     with pytest.raises(DatasetError, match="no such file"):
         load_dataset_file(str(tmp_path / "nope.hdf5"))
+    (tmp_path / "adir.hdf5").mkdir()
+    with pytest.raises(DatasetError, match="a directory, not a dataset file"):
+        load_dataset_file(str(tmp_path / "adir.hdf5"))
 
 
 def _minari_buffers(seed=0):

@@ -304,6 +304,11 @@ def test_a_hand_edited_config_of_the_wrong_type_is_malformed(tmp_path):
                                                                        "act_dim": 2}}
     (tmp_path / "config.json").write_text(json.dumps(saved))
     assert read_run_config(tmp_path)[2].steps == 10
+    # a run evaluated never (--eval-every 0) has a last checkpoint but no best one
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / "last.msgpack").write_bytes(b"")
+    with pytest.raises(ValueError, match="the best checkpoint is saved at evaluations"):
+        load_run(tmp_path, "best")
     saved["run"]["steps"] = "abc"
     (tmp_path / "config.json").write_text(json.dumps(saved))
     with pytest.raises(ValueError, match="config.json is malformed"):

@@ -306,7 +306,11 @@ def cmd_plot(argv: list[str]) -> int:
     parser.add_argument("run_dirs", nargs="+", help="run directories written by mqncqr train")
     parser.add_argument("--out", help="folder for the PNG files (default RUN_DIR/plots)")
     args = parser.parse_args(argv)
-    for path in plot_runs(args.run_dirs, args.out):
+    written = plot_runs(args.run_dirs, args.out)
+    if not written:
+        raise CliError(f"nothing to plot in {' '.join(args.run_dirs)}: no finite values in "
+                       "progress.csv or eval.csv, no summary and no checkpoint")
+    for path in written:
         print(path)
     return 0
 

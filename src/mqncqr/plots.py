@@ -99,11 +99,13 @@ def _band(ax, series: list[tuple[np.ndarray, np.ndarray]], label: str) -> None:
 
 def learning_curves(runs: list[RunRecord], out: Path) -> Path | None:
     plt = _pyplot()
-    if not any("step" in r.evals for r in runs):
-        return None
+    keys = ("mean_return", "worst_0.1_return")
+    if not any("step" in r.evals and np.isfinite(r.evals.get(k, np.nan)).any()
+               for r in runs for k in keys):
+        return None  # no evaluation, or only non-finite ones (a diverged run)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for label, group in _groups(runs).items():
-        for ax, key in zip(axes, ("mean_return", "worst_0.1_return"), strict=True):
+        for ax, key in zip(axes, keys, strict=True):
             _band(ax, [(r.evals["step"], r.evals[key]) for r in group if key in r.evals], label)
     for ax, title in zip(axes, ("mean return", "worst-0.1 return"), strict=True):
         ax.set_xlabel("update")

@@ -529,6 +529,9 @@ def load_run(run_dir: str | Path, checkpoint: str = "last"):
     path = Path(run_dir) / "checkpoints" / f"{checkpoint}.msgpack"
     algo, config, run, dims = read_run_config(run_dir)
     if not path.is_file():
+        if checkpoint == "best" and (path.parent / "last.msgpack").is_file():
+            raise ValueError(f"{path} not found: the best checkpoint is saved at evaluations, "
+                             f"and {run_dir} had none (--eval-every 0?); use --checkpoint last")
         raise ValueError(f"{path} not found: is {run_dir} a run directory?")
     template = algo.init(config, *dims, jax.random.PRNGKey(0))
     state, loop = load_checkpoint(path, template)

@@ -74,7 +74,8 @@ def read_hdf5_arrays(path: str | Path) -> tuple[dict, dict]:
     """
     path = Path(path)
     if not path.is_file():
-        raise DatasetError(f"{path}: no such file")
+        raise DatasetError(f"{path}: a directory, not a dataset file" if path.is_dir()
+                           else f"{path}: no such file")
     h5py = _h5py()
     try:
         with h5py.File(path, "r") as f:
