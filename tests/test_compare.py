@@ -100,3 +100,11 @@ def test_compare_cli_errors_are_one_line(argv, needle, capsys, tmp_path, monkeyp
     err = capsys.readouterr().err.strip()
     assert needle in err and len(err.splitlines()) == 1
     assert not (tmp_path / "x").exists()
+
+
+def test_compare_refuses_an_out_that_is_a_file_before_training(capsys, tmp_path):
+    (tmp_path / "f").write_text("keep")
+    assert main(["compare", "--algos", "bc", "--out", str(tmp_path / "f")]) == 2
+    captured = capsys.readouterr()
+    assert "is a file" in captured.err and len(captured.err.strip().splitlines()) == 1
+    assert "training" not in captured.out and (tmp_path / "f").read_text() == "keep"

@@ -74,6 +74,10 @@ def test_relabel_never_overwrites(relabelled, capsys):
     assert main(["relabel", str(src), "--task", "hopper", "--out", str(src)]) == 2
     assert "never overwrites" in capsys.readouterr().err
     assert {p: _digest(p) for p in (src, out)} == before
+    nowhere = out.parent / "no" / "such" / "x.hdf5"
+    assert main(["relabel", str(src), "--task", "hopper", "--out", str(nowhere)]) == 2
+    err = capsys.readouterr().err
+    assert f"its folder {nowhere.parent} does not exist" in err and len(err.splitlines()) == 1
 
 
 def test_relabel_refuses_an_already_relabelled_file(relabelled, capsys):

@@ -403,6 +403,8 @@ def cmd_relabel(argv: list[str]) -> int:
     src, out = Path(args.path), Path(args.out)
     if out.exists() or (src.exists() and out.resolve() == src.resolve()):
         raise CliError(f"{out} exists; relabel never overwrites a file (choose another --out)")
+    if not out.parent.is_dir():
+        raise CliError(f"--out {out}: its folder {out.parent} does not exist")
     arrays, metadata = read_hdf5_arrays(src)
     check_arrays(arrays, str(src))
     result = relabel(arrays, args.task, args.variant, args.seed, source=str(src),

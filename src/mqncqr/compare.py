@@ -116,6 +116,8 @@ def compare(algos, dataset: str, risk: str, seeds, steps: int | None, out,
             command: str | None = None) -> dict:
     """Train what is missing, then write DIR/results.json, results.md, learning_curves.png."""
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file; compare writes a folder of runs there")
     runs = plan(algos, dataset, risk, seeds, steps, out, progress)
     states = [status(p) for p in runs]  # every directory checked before any training
     task = get_task(dataset)
