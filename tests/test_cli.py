@@ -149,6 +149,7 @@ def test_a_corrupt_json_file_is_named_in_the_error(tmp_path, capsys):
                                       "10,nan,nan,nan,nan,nan\n")
     code, _, err = run_cli(["plot", str(run)], capsys)
     one_line(code, err, "nothing to plot")
+    assert not (run / "plots").exists()
 
 
 @pytest.mark.parametrize("command", ["presets", "datasets"])

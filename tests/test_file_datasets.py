@@ -192,3 +192,16 @@ def test_datasets_reports_malformed_files_on_their_line(monkeypatch, capsys, tmp
     assert f"{group}  unreadable: 'rewards' is a group" in out
     assert f"{listed}  unreadable: malformed metadata" in out
     assert f"{root / 'hopper_fine.hdf5'}  20 rows  env: Hopper-v5" in out
+
+
+def test_a_bad_env_id_in_the_metadata_is_blamed_on_the_file_not_on_env(tmp_path):
+    from mqncqr.tasks import get_task
+
+    path = _random_hopper_file(tmp_path / "hopper_meta.hdf5", steps=50)
+    with h5py.File(path, "a") as f:
+        f.attrs[METADATA_ATTR] = json.dumps({"env_id": "NoSuchEnv-v0"})
+    with pytest.raises(ValueError, match=r"its metadata's env_id 'NoSuchEnv-v0'.*give --env"):
+        get_task(str(path))
+    with pytest.raises(ValueError, match=r"^--env 'Nope-v1'"):
+        get_task(str(path), "Nope-v1")
+    assert get_task(str(path), "Hopper-v5").name == str(path)  # --env overrides the file

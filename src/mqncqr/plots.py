@@ -265,6 +265,7 @@ def plot_runs(run_dirs, out: str | Path | None = None) -> list[Path]:
         raise ValueError("give at least one run directory")
     runs = [RunRecord(d) for d in run_dirs]
     out = Path(out) if out else runs[0].path / "plots"
+    created = not out.exists()
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -275,4 +276,7 @@ def plot_runs(run_dirs, out: str | Path | None = None) -> list[Path]:
         if (run.path / "checkpoints" / "last.msgpack").is_file():
             name = f"trajectories_{run.path.name}.png" if len(runs) > 1 else "trajectories.png"
             written.append(trajectories(run.path, out, name=name))
-    return [p for p in written if p is not None]
+    written = [p for p in written if p is not None]
+    if not written and created:
+        out.rmdir()  # nothing to draw: leave no empty folder behind
+    return written

@@ -106,6 +106,7 @@ def _file_task(spec: str, env_id: str | None, stochastic: str | None) -> Task:
 
     dataset = load_dataset_file(spec)
     meta = dataset.metadata
+    origin = "--env" if env_id else f"{spec}: its metadata's env_id"  # who named the env
     env_id = env_id or meta.get("env_id")
     if env_id is None:
         raise ValueError(f"{spec}: cannot tell which environment the data comes from; "
@@ -113,10 +114,12 @@ def _file_task(spec: str, env_id: str | None, stochastic: str | None) -> Task:
     relabel = meta.get("stochastic") or {}
     variant = stochastic or relabel.get("variant") or "none"
     if variant not in STOCHASTIC:
-        raise ValueError(f"--stochastic {variant!r}: choose one of {STOCHASTIC}")
+        where = "--stochastic" if stochastic else f"{spec}: its metadata's variant"
+        raise ValueError(f"{where} {variant!r}: choose one of {STOCHASTIC}")
     if env_id not in RISKY_TASKS:
-        raise ValueError(f"--env {env_id!r}: evaluation environments are "
-                         f"{sorted(RISKY_TASKS)}")
+        raise ValueError(f"{origin} {env_id!r}: evaluation environments are "
+                         f"{sorted(RISKY_TASKS)}" + ("" if origin == "--env" else
+                                                     "; give --env to override it"))
     risky_task = relabel.get("task") or RISKY_TASKS[env_id]
     if variant != "none" and risky_task == "halfcheetah" and "expert" in Path(spec).name \
             and "medium" not in Path(spec).name:
