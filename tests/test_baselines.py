@@ -112,7 +112,7 @@ def test_oraac_fractions_are_shared_across_the_batch_and_sorted():
     assert tau.shape == (5, 32)
     assert (tau == tau[:1]).all()
     assert (np.diff(tau[0]) > 0).all() and 0 < tau.min() and tau.max() < 1
-    np.testing.assert_allclose(np.asarray(fr.weights).sum(-1), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(fr.weights), 1 / 32, rtol=1e-6)  # IQN's mean
 
 
 TINY_ORAAC = dict(hidden=16, embed_dim=8, n_quantiles=8, n_target_quantiles=8,
@@ -134,7 +134,15 @@ def _changed(a, b) -> bool:
                                                         strict=True))
 
 
-def test_oraac_moves_actor_and_targets_every_second_update():
+def test_oraac_moves_actor_and_targets_every_second_update(monkeypatch):
+    schemes = []  # the actor's risk estimate: ORAAC's plain Monte Carlo average
+
+    def recording(*args):
+        schemes.append(args[-1])
+        return oraac_risk(*args)
+
+    oraac_risk = oraac.estimate_risk
+    monkeypatch.setattr(oraac, "estimate_risk", recording)
     config = oraac.ORAACConfig(**TINY_ORAAC)
     state = oraac.init(config, OBS_DIM, ACT_DIM, jax.random.PRNGKey(0))
     step = jax.jit(lambda s, b, k: oraac.update(config, s, b, k))
@@ -150,6 +158,7 @@ def test_oraac_moves_actor_and_targets_every_second_update():
         assert float(metrics["crossing_ratio"]) >= 0
         state = new
     assert step._cache_size() == 1
+    assert set(schemes) == {"iid"}
 
 
 def test_oraac_targets_start_as_copies_and_evaluation_is_in_the_box():

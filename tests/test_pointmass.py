@@ -71,7 +71,7 @@ def test_monte_carlo_separates_mean_and_worst_case():
     for detour in ("detour-right", "detour-left"):
         returns, risky, lengths = route_returns(detour, seed=1)
         assert risky.mean() < 0.01 and lengths.max() < 100  # round the disk, to the goal
-        assert straight.mean() - returns.mean() > 1.9  # SPEC: about 2 points of mean
+        assert straight.mean() - returns.mean() > 2.0  # SPEC: at least 2 points of mean
         assert worst_fraction_mean(returns) - worst_fraction_mean(straight) > 8  # >= 5 asked
     # the margins are far outside Monte Carlo error (standard error of the mean ~0.03)
     assert straight.std() / np.sqrt(len(straight)) < 0.05

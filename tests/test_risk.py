@@ -86,6 +86,29 @@ def test_sampled_fraction_path(f, spec, expected, tol, jump, scheme):
         assert fractions.full == (risk.param >= 1)
 
 
+def test_iid_fractions_give_an_unbiased_cvar_at_oraacs_k_of_8():
+    """ORAAC averages K = 8 draws of U(0, eta) with equal weights: unbiased for any quantile
+    function. Weighting each draw by its midpoint cell (`uniform`) is not, at this K."""
+    rows = 20_000
+    obs, act = np.zeros((rows, OBS_DIM), np.float32), np.zeros((rows, ACT_DIM), np.float32)
+    tail = lambda t: jnp.where(t < 0.01, -20.0, -3.0)  # noqa: E731  (CVaR_0.1 = -4.7)
+    risk = RiskMeasure.parse("cvar:0.1")
+
+    def estimate(scheme):
+        critic = FakeCritic(tail, kind="iqn")
+        value = np.asarray(estimate_risk(critic, None, obs, act, risk, _key(7), 8, scheme))
+        (fractions,) = critic.seen
+        return value.mean(), fractions
+
+    iid, fractions = estimate("iid")
+    np.testing.assert_allclose(np.asarray(fractions.weights), 1 / 8, rtol=1e-6)
+    assert np.all(np.diff(np.asarray(fractions.tau), axis=-1) >= 0)  # still a sorted set
+    # one row's estimate has a standard deviation of 17 * sqrt(0.09 / 8) = 1.8: 5 SE here
+    assert abs(iid - (-4.7)) < 5 * 1.8 / np.sqrt(rows)
+    midpoint, _ = estimate("uniform")
+    assert midpoint - (-4.7) > 0.25  # reads the 1% tail as about 0.79%
+
+
 @pytest.mark.parametrize("f,spec,expected,tol,jump", CLOSED_FORMS)
 @pytest.mark.parametrize("scheme", ["iqn", "uniform", "fixed"])
 def test_full_set_path(f, spec, expected, tol, jump, scheme):

@@ -35,9 +35,9 @@ from mqncqr.evaluate import evaluate
 # (task, variant): kind, threshold, prob, cost, forward reward removed (SPEC 4.2 table)
 SPEC_TABLE = {
     ("halfcheetah", "official"): ("velocity", 4.0, 0.05, 70.0, True),
-    ("halfcheetah", "paper"): ("velocity", 4.0, 0.1, 70.0, True),
+    ("halfcheetah", "paper"): ("velocity", 4.0, 0.1, 70.0, False),  # r - q 1{v >= 4} B
     ("halfcheetah-expert", "official"): ("velocity", 10.0, 0.05, 60.0, True),
-    ("halfcheetah-expert", "paper"): ("velocity", 10.0, 0.1, 70.0, True),
+    ("halfcheetah-expert", "paper"): ("velocity", 10.0, 0.1, 70.0, False),
     ("hopper", "official"): ("angle", 0.1, 0.1, 50.0, False),
     ("hopper", "paper"): ("angle", 0.5, 0.1, 50.0, False),
     ("walker2d", "official"): ("angle", 0.5, 0.1, 30.0, False),

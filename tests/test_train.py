@@ -128,6 +128,11 @@ def test_presets_apply_in_order_and_reject_unknown():
     assert task.actor_lr == 3e-6 and task.risk == "cvar:0.1" and task.anchor == "bottom"
     with pytest.raises(ValueError, match="unknown preset"):
         apply_presets(config, ["nope"])
+    # the CQL baseline takes a task's row (SPEC 2.6) from its neutral preset; it has no risk
+    cql = apply_presets(get_algorithm("cql").default_config(), ["hopper-medium-neutral"])
+    assert (cql.min_z_weight, cql.lagrange_threshold, cql.actor_lr) == (10.0, 10.0, 3e-5)
+    with pytest.raises(ValueError, match=r"sets \['risk'\]"):
+        apply_presets(get_algorithm("cql").default_config(), ["hopper-medium-cvar0.1"])
 
 
 def test_evaluate_command_reloads_the_checkpoint(tmp_path, capsys):

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-SCHEMES = ("iqn", "uniform", "fixed")
+SCHEMES = ("iqn", "uniform", "fixed", "iid")
 
 
 @struct.dataclass
@@ -45,6 +45,15 @@ def uniform_fractions(key: jax.Array, batch: int, n: int) -> Fractions:
     return Fractions(tau=tau, widths=jnp.diff(edges, axis=-1), full=True)
 
 
+def iid_fractions(key: jax.Array, batch: int, n: int) -> Fractions:
+    """N sorted U(0,1) samples weighted 1/N each: the plain Monte Carlo average (ORAAC, IQN).
+
+    Unbiased for any integrand, where `uniform`'s midpoint cells are not (at N = 8 they read
+    the mass below 0.1 as about 0.079); the widths are weights here, not cells."""
+    tau = jnp.sort(jax.random.uniform(key, (batch, n), minval=1e-6, maxval=1.0 - 1e-6), axis=-1)
+    return Fractions(tau=tau, widths=jnp.full_like(tau, 1.0 / n), full=True)
+
+
 def fixed_fractions(batch: int, n: int) -> Fractions:
     """QR-DQN fractions tau_i = (i + 0.5)/N with widths 1/N (evaluation and plots)."""
     tau = (jnp.arange(n) + 0.5) / n  # [N]
@@ -63,6 +72,8 @@ def sample_fractions(scheme: str, key: jax.Array, batch: int, n: int) -> Fractio
         return uniform_fractions(key, batch, n)
     if scheme == "fixed":
         return fixed_fractions(batch, n)
+    if scheme == "iid":
+        return iid_fractions(key, batch, n)
     raise ValueError(f"unknown fraction scheme {scheme!r}; choose one of {SCHEMES}")
 
 

@@ -77,7 +77,7 @@ class MQNCQRConfig:
     n_risk_quantiles: int = 32
     """K: fractions used to estimate the actor's risk value."""
     fraction_scheme: str = "iqn"
-    """Fraction sampling scheme: 'iqn' (released), 'uniform' or 'fixed'."""
+    """Fraction sampling scheme: 'iqn' (released), 'uniform', 'fixed' or 'iid' (equal weights)."""
     risk: str = "neutral"
     """Risk measure of the actor: neutral, cvar:ETA, wang:BETA, cpw:ETA, pow:ETA."""
     released_cvar_clip: bool = False

@@ -24,6 +24,10 @@ from mqncqr.networks import VAE, Critic, PerturbationActor, vae_sample
 from mqncqr.risk import RiskMeasure, estimate_risk
 from mqncqr.validation import check_fields
 
+# ORAAC's fractions, for its critic's loss and its actor's CVaR: K ~ U(0, 1) averaged with
+# equal weights (Monte Carlo), as its code does
+ORAAC_FRACTIONS = "iid"
+
 
 @dataclasses.dataclass(frozen=True)
 class ORAACConfig:
@@ -133,8 +137,9 @@ def init(config: ORAACConfig, obs_dim: int, act_dim: int, key) -> ORAACState:
 
 
 def shared_fractions(key, batch_size: int, n: int) -> Fractions:
-    """N sorted U(0, 1) fractions drawn once and shared by every sample. -> [B, N]."""
-    drawn = sample_fractions("uniform", key, 1, n)  # [1, N]
+    """N sorted U(0, 1) fractions drawn once and shared by every sample, weighted 1/N as
+    ORAAC's IQN loss averages them. -> [B, N]."""
+    drawn = sample_fractions(ORAAC_FRACTIONS, key, 1, n)  # [1, N]
     return Fractions(jnp.broadcast_to(drawn.tau, (batch_size, n)),
                      jnp.broadcast_to(drawn.widths, (batch_size, n)), full=True)
 
@@ -190,7 +195,7 @@ def update(config: ORAACConfig, state: ORAACState, batch: Batch, key):
     def actor_loss_fn(actor_params):
         action = policy_action(config, actor_params, vae_params, batch.obs, keys[4], act_dim)
         value = estimate_risk(critic, critic_params, batch.obs, action, risk, keys[5],
-                              config.risk_fractions, "uniform")[0]  # [B]
+                              config.risk_fractions, ORAAC_FRACTIONS)[0]  # [B]
         return -jnp.mean(value)
 
     def policy_step(operand):

@@ -54,7 +54,9 @@ def apply_presets(config, names) -> object:
         if name not in PRESETS:
             raise ValueError(f"unknown preset {name!r}; see `mqncqr presets` "
                              f"(e.g. released, hopper-medium-cvar0.1)")
-        overrides = PRESETS[name]
+        overrides = dict(PRESETS[name])
+        if "risk" not in fields and overrides.get("risk") == "neutral":
+            del overrides["risk"]  # a risk-neutral algorithm (cql) takes the rest of the row
         unknown = sorted(set(overrides) - fields)
         if unknown:
             raise ValueError(f"preset {name!r} sets {unknown}, which "

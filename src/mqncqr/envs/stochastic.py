@@ -69,14 +69,17 @@ class RiskyParams:
 
 
 _CHEETAH = dict(kind="velocity", remove_forward=True)
+# the paper's text: r - q 1{v >= v_bar} B_0.1, the forward reward kept
+_CHEETAH_PAPER = dict(kind="velocity", remove_forward=False)
 PRESETS: dict[tuple[str, str], RiskyParams] = {
     ("halfcheetah", "official"): RiskyParams(threshold=4.0, prob=0.05, cost=70.0, **_CHEETAH),
-    ("halfcheetah", "paper"): RiskyParams(threshold=4.0, prob=0.1, cost=70.0, **_CHEETAH),
+    ("halfcheetah", "paper"): RiskyParams(threshold=4.0, prob=0.1, cost=70.0,
+                                          **_CHEETAH_PAPER),
     ("halfcheetah-expert", "official"): RiskyParams(threshold=10.0, prob=0.05, cost=60.0,
                                                     **_CHEETAH),
     # the paper's text gives one halfcheetah setting (p 0.1, q 70) for every dataset
     ("halfcheetah-expert", "paper"): RiskyParams(threshold=10.0, prob=0.1, cost=70.0,
-                                                 **_CHEETAH),
+                                                 **_CHEETAH_PAPER),
     ("hopper", "official"): RiskyParams("angle", threshold=0.1, prob=0.1, cost=50.0),
     # v5's Hopper is unhealthy beyond |pitch| 0.2, so with 0.5 no healthy state is risky
     ("hopper", "paper"): RiskyParams("angle", threshold=0.5, prob=0.1, cost=50.0),
