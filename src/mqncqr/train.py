@@ -233,14 +233,6 @@ def load_checkpoint(path: Path, template):
     return state, loop
 
 
-def load_checkpoint_step(path: Path):
-    """The step a checkpoint was saved at (None if it cannot be read)."""
-    try:
-        return int(serialization.msgpack_restore(path.read_bytes())["loop"]["step"])
-    except Exception:  # a damaged file: the caller only reports the step
-        return None
-
-
 class _RunHost:
     """The host side of one run directory: its loop position, logs, checkpoints, best score."""
 
@@ -267,6 +259,7 @@ class _RunHost:
         self.record = record
         self.progress_log = self.eval_log = self.writer = None
         self.last_eval = None
+        self.saved_step = None  # of checkpoints/last.msgpack, once there is one
 
     def restore(self, template):
         last = self.out / "checkpoints" / "last.msgpack"
@@ -274,6 +267,7 @@ class _RunHost:
             raise ValueError(f"{self.out} has no checkpoint to resume from (the run stopped "
                              "before its first one): remove it or choose another --out")
         state, self.loop = load_checkpoint(last, template)
+        self.saved_step = self.loop["step"]
         if self.loop["step"] > self.run.steps:
             raise ValueError(f"{self.out} is already at step {self.loop['step']} > --steps "
                              f"{self.run.steps}")
@@ -292,6 +286,8 @@ class _RunHost:
 
     def checkpoint(self, state, name: str = "last.msgpack") -> None:
         save_checkpoint(self.out / "checkpoints" / name, state, self.loop)
+        if name == "last.msgpack":
+            self.saved_step = self.loop["step"]
 
     def log(self, metrics: dict, done: int) -> None:
         if self.progress_log is None:
@@ -300,9 +296,8 @@ class _RunHost:
         self.progress_log.write(dict(metrics, step=done))  # the diverged row too: the record
         bad = [k for k, v in metrics.items() if not np.isfinite(v)]
         if bad:
-            last = self.out / "checkpoints" / "last.msgpack"
-            kept = (f"checkpoints/last.msgpack (step {load_checkpoint_step(last)}) is kept"
-                    if last.is_file() else "no checkpoint had been saved yet")
+            kept = ("no checkpoint had been saved yet" if self.saved_step is None else
+                    f"checkpoints/last.msgpack (step {self.saved_step}) is kept")
             raise TrainingDiverged(f"{self.out}: training diverged, non-finite {', '.join(bad)} "
                                    f"at step {done}; {kept}. Lower the learning rates or check "
                                    "the scale of the dataset's rewards")

@@ -81,9 +81,6 @@ def _array_text(x: np.ndarray) -> str:
     return np.array2string(np.asarray(x), max_line_width=10**9, separator=", ", threshold=8)
 
 
-_GYM_WARNINGS: set = set()  # each of gymnasium's warnings once, as its own default filter does
-
-
 def make_env(env_id: str):
     """The Gymnasium env, checked: a flat Box observation and a Box action in [-1, 1].
 
@@ -111,11 +108,8 @@ def make_env(env_id: str):
         except gym_error.Error as err:
             raise ValueError(f"--env {env_id!r}: cannot make this environment: "
                              f"{_one_line(err)}") from None
-    for w in caught:
-        seen = (str(w.message), w.category, w.filename, w.lineno)
-        if seen not in _GYM_WARNINGS:
-            _GYM_WARNINGS.add(seen)
-            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    for w in caught:  # the default filter shows each of them once
+        warnings.warn(w.message, w.category, stacklevel=2)
     action_space, obs_space = env.action_space, env.observation_space
     if not isinstance(action_space, gym.spaces.Box):
         env.close()

@@ -43,8 +43,9 @@ def check_finite(value: np.ndarray, key: str, source: str) -> None:
         rows = np.flatnonzero(bad)
         raise DatasetError(f"{source}: '{key}' has NaN or inf in {len(rows)} rows "
                            f"(first: {rows[:5].tolist()})")
-    with np.errstate(over="ignore"):
-        big = ~np.isfinite(flat.astype(np.float32)).all(axis=1)
+    if value.dtype.kind != "f" or value.dtype.itemsize <= 4:
+        return  # float32 and narrower, bools and ints (|int64| < 1e19) all fit in float32
+    big = (np.abs(flat) > np.finfo(np.float32).max).any(axis=1)
     if big.any():
         rows = np.flatnonzero(big)
         raise DatasetError(f"{source}: '{key}' has values beyond the float32 range (|x| > "

@@ -24,7 +24,6 @@ from mqncqr.data.dataset import (
     TransitionDataset,
     check_action_box,
     check_finite,
-    check_real,
 )
 
 REQUIRED = ("observations", "actions", "rewards", "terminals")
@@ -117,8 +116,7 @@ def check_arrays(arrays: dict, source: str) -> int:
         if len(value) != n:
             raise DatasetError(f"{source}: '{key}' has {len(value)} rows, 'observations' "
                                f"has {n}")
-        check_real(value, key, source)  # not strings, not complex
-        check_finite(value, key, source)  # also values that overflow float32
+        check_finite(value, key, source)  # also: real numbers only, within float32
     for key in ("terminals", "timeouts"):
         if key in arrays and not np.isin(arrays[key], (0, 1)).all():
             raise DatasetError(f"{source}: '{key}' must hold 0/1 flags")
