@@ -16,6 +16,7 @@ import jax
 import numpy as np
 import pytest
 
+from mqncqr.cli import main
 from mqncqr.networks import Critic
 
 # Many tests compile the very same program (a tiny config trained, interrupted and resumed,
@@ -86,3 +87,21 @@ LONGEST_FIRST = ("test_two_paths.py", "test_two_paths_baselines.py", "test_workf
 def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: same order within
+
+
+def run_cli(argv, capsys):
+    """`mqncqr ARGV` through the entry point: (exit code, stdout, stderr)."""
+    try:
+        code = main(argv)
+    except SystemExit as exit_:  # argparse's and tyro's own exits
+        code = exit_.code
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def assert_one_line_error(code, err, *needles):
+    """SPEC 7: exit status 2 and one line on stderr, no traceback, naming what is wrong."""
+    assert code == 2 and "Traceback" not in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    for needle in needles:
+        assert needle in err, err

@@ -3,17 +3,7 @@
 import json
 
 import pytest
-
-from mqncqr.cli import main
-
-
-def run_cli(argv, capsys):
-    try:
-        code = main(argv)
-    except SystemExit as exit_:  # tyro's own argument errors
-        code = exit_.code
-    captured = capsys.readouterr()
-    return code, captured.out, captured.err
+from conftest import assert_one_line_error, run_cli
 
 
 @pytest.mark.parametrize("argv, needle", [
@@ -85,23 +75,17 @@ TINY = ["--hidden", "16", "--embed-dim", "8", "--actor-hidden", "16", "--n-quant
         "--batch-size", "16", "--no-progress"]
 
 
-def one_line(code, err, needle):
-    assert code == 2 and "Traceback" not in err, err
-    assert len([line for line in err.strip().splitlines() if line.strip()]) == 1, err
-    assert needle in err, err
-
-
 def test_a_diverging_run_stops_with_one_line_that_says_what_is_kept(tmp_path, capsys):
     out = tmp_path / "div"
     # behaviour cloning: the cheapest update to compile, driven to inf by its learning rate
     code, _, err = run_cli(["train", "--algo", "bc", "--steps", "20", "--scan-steps", "10",
                             "--eval-every", "0", "--actor-lr", "1e30", "--actor-hidden", "16",
                             "--batch-size", "16", "--no-progress", "--out", str(out)], capsys)
-    one_line(code, err, "training diverged")
+    assert_one_line_error(code, err, "training diverged")
     assert "no checkpoint had been saved yet" in err
     assert (out / "progress.csv").read_text().count("\n") == 2  # header + the diverged row
     code, _, err = run_cli(["train", "--resume", "--out", str(out)], capsys)
-    one_line(code, err, "has no checkpoint to resume from")
+    assert_one_line_error(code, err, "has no checkpoint to resume from")
 
 
 @pytest.mark.parametrize("argv, needle", [
@@ -118,7 +102,7 @@ def test_more_bad_arguments_exit_2_with_one_line_before_any_work(argv, needle, t
     out = tmp_path / "never"
     extra = ["--out", str(out)] if argv[0] == "train" and "--resume" not in argv else []
     code, _, err = run_cli(argv + extra, capsys)
-    one_line(code, err, needle)
+    assert_one_line_error(code, err, needle)
     assert not out.exists()  # refused before anything was created
 
 
@@ -128,7 +112,7 @@ def test_seeds_are_all_checked_before_any_directory_is_made(tmp_path, capsys):
     (root / "seed6" / "keep.txt").write_text("keep")
     code, _, err = run_cli(["train", "--seeds", "5", "6", "--steps", "10", "--out", str(root),
                             *TINY], capsys)
-    one_line(code, err, "seed6 exists and is not empty")
+    assert_one_line_error(code, err, "seed6 exists and is not empty")
     assert sorted(p.name for p in root.iterdir()) == ["seed6"]  # no seed5/ left behind
     assert (root / "seed6" / "keep.txt").read_text() == "keep"
 
@@ -139,16 +123,16 @@ def test_a_corrupt_json_file_is_named_in_the_error(tmp_path, capsys):
     (run / "config.json").write_text('{"algo": "mqn-cqr", "run": {}, "config": {}}')
     (run / "summary.json").write_text("{")
     code, _, err = run_cli(["plot", str(run)], capsys)
-    one_line(code, err, f"{run / 'summary.json'} is not valid JSON")
+    assert_one_line_error(code, err, f"{run / 'summary.json'} is not valid JSON")
     (run / "summary.json").unlink()
     (run / "eval.csv").write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
     code, _, err = run_cli(["plot", str(run)], capsys)
-    one_line(code, err, f"{run / 'eval.csv'} cannot be read as CSV")
+    assert_one_line_error(code, err, f"{run / 'eval.csv'} cannot be read as CSV")
     (run / "eval.csv").write_text("step,mean_return\n10,nan\n20,nan\n")  # a diverged run
     (run / "progress.csv").write_text("step,critic_loss,z_low,z_mean,z_high,crossing_ratio\n"
                                       "10,nan,nan,nan,nan,nan\n")
     code, _, err = run_cli(["plot", str(run)], capsys)
-    one_line(code, err, "nothing to plot")
+    assert_one_line_error(code, err, "nothing to plot")
     assert not (run / "plots").exists()
 
 

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import assert_one_line_error
 
 from mqncqr.cli import main
 from mqncqr.collect.pipeline import choose_medium, collect
@@ -113,14 +114,6 @@ def run_collect_cli(argv, capsys):
     except SystemExit as exit_:
         code = exit_.code
     return code, capsys.readouterr().err
-
-
-def assert_one_line_error(code, err, *needles):
-    assert code == 2
-    assert "Traceback" not in err
-    assert len(err.strip().splitlines()) == 1, err
-    for needle in needles:
-        assert needle in err, err
 
 
 @pytest.fixture

@@ -13,6 +13,7 @@ import time
 import jax
 import numpy as np
 import pytest
+from conftest import assert_one_line_error, run_cli
 
 from mqncqr.algos import get_algorithm
 from mqncqr.cli import main
@@ -178,28 +179,11 @@ def test_ctrl_c_saves_a_checkpoint_and_says_how_to_resume(tmp_path):
     assert [int(r["step"]) for r in read_csv(out / "progress.csv")][-1] == loop["step"] + 20
 
 
-def run_cli(argv, capsys):
-    try:
-        code = main(argv)
-    except SystemExit as exit_:
-        code = exit_.code
-    captured = capsys.readouterr()
-    return code, captured.out, captured.err
-
-
-def one_line_error(code, err, needle):
-    assert code == 2
-    assert "Traceback" not in err
-    lines = [line for line in err.strip().splitlines() if line.strip()]
-    assert len(lines) == 1, err
-    assert needle in err, err
-
-
 def test_unwritable_output_directory(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("keep")
     code, _, err = run_cli(["train", "--steps", "10", "--out", str(blocker / "run")], capsys)
-    one_line_error(code, err, "cannot create output directory")
+    assert_one_line_error(code, err, "cannot create output directory")
     assert blocker.read_text() == "keep"
 
 
@@ -215,7 +199,7 @@ def test_unwritable_output_directory(tmp_path, capsys):
 ])
 def test_resume_evaluate_plot_errors(argv, needle, capsys):
     code, _, err = run_cli(argv, capsys)
-    one_line_error(code, err, needle)
+    assert_one_line_error(code, err, needle)
 
 
 def test_resume_of_a_finished_run_with_fewer_steps_is_refused(tmp_path, capsys):
@@ -224,7 +208,7 @@ def test_resume_of_a_finished_run_with_fewer_steps_is_refused(tmp_path, capsys):
     before = (tmp_path / "r" / "summary.json").read_bytes()
     code, _, err = run_cli(["train", "--resume", "--out", str(tmp_path / "r"), "--steps", "25"],
                            capsys)
-    one_line_error(code, err, "already at step 50")
+    assert_one_line_error(code, err, "already at step 50")
     assert (tmp_path / "r" / "summary.json").read_bytes() == before
 
 
