@@ -27,12 +27,14 @@ def _parse(value: str):
 
 
 def program(case: bench.Case):
-    """A single-seed case's compiled block of updates and its arguments, as `mqncqr bench`
-    runs it: (compiled, args, updates per call)."""
+    """A case's compiled block of updates and its arguments, as `mqncqr bench` runs it:
+    (compiled, args, updates per call; seed-updates for a vmapped case)."""
     algo, config, state, data = bench.setup(case)
-    args = (state, data, jax.random.PRNGKey(1))
-    chunk = make_train_chunk(algo, config, case.scan_steps, None)
-    return chunk.lower(*args).compile(), args, case.scan_steps
+    seeds = case.seeds if case.seeds > 1 else None
+    key = jax.random.split(jax.random.PRNGKey(1), seeds) if seeds else jax.random.PRNGKey(1)
+    args = (state, data, key)
+    chunk = make_train_chunk(algo, config, case.scan_steps, seeds)
+    return chunk.lower(*args).compile(), args, case.scan_steps * case.seeds
 
 
 def run(case_name: str, field: str, values: list, calls: int) -> dict:

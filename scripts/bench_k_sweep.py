@@ -46,13 +46,13 @@ def tune_malloc() -> dict:
 def run(case_name: str, ks: list[int], calls: int, tuned_malloc: bool) -> dict:
     tuned = tune_malloc() if tuned_malloc else {}
     case = bench.CASES[case_name]
-    programs = {}
+    programs, per_call = {}, {}
     for k in ks:
-        fn, args, _ = program(dataclasses.replace(case, scan_steps=k))
+        fn, args, per_call[str(k)] = program(dataclasses.replace(case, scan_steps=k))
         programs[str(k)] = (fn, args)
     timings = bench.paired_ms(programs, calls)
-    for k, timing in timings.items():
-        timing["updates_per_s"] = int(k) / timing["median_ms"] * 1e3
+    for k, timing in timings.items():  # seed-updates for a vmapped case
+        timing["updates_per_s"] = per_call[k] / timing["median_ms"] * 1e3
         print(f"{case_name} K={k}: {timing['updates_per_s']:.3f} updates/s, "
               f"{timing['minor_page_faults_per_call']:.0f} minor page faults per call",
               flush=True)

@@ -27,11 +27,11 @@ import numpy as np
 from mqncqr import bench
 from mqncqr.algos import get_algorithm
 from mqncqr.algos.common import cql_penalty_actions
-from mqncqr.algos.mqn_cqr import penalty_fraction, penalty_values
+from mqncqr.algos.mqn_cqr import penalty_fraction, penalty_gaps
 from mqncqr.data.dataset import Batch
 from mqncqr.fractions import sample_fractions
 from mqncqr.io import write_json_atomic
-from mqncqr.losses import cql_gap, quantile_huber_loss
+from mqncqr.losses import quantile_huber_loss
 from mqncqr.networks import TanhGaussianActor, tanh_gaussian_sample
 from mqncqr.risk import RiskMeasure, estimate_risk
 
@@ -94,9 +94,9 @@ def profile(case_name: str, repeats: int) -> dict:
     def penalty_pass(config, index):
         def penalty(params, batch):
             def loss(p):
-                z_ood = penalty_values(config, critic, p, batch.obs, ood, ood_fr, index)
                 z = critic.quantiles(p, batch.obs, batch.actions, pred)
-                return jnp.sum(jax.vmap(cql_gap, in_axes=(0, None, 0))(z_ood, logq, z))
+                return jnp.sum(penalty_gaps(config, critic, p, batch.obs, ood, logq, ood_fr,
+                                            index, z))
             return jax.grad(loss)(params)
         return penalty
 
@@ -130,8 +130,7 @@ def profile(case_name: str, repeats: int) -> dict:
     for name, visited in loop_at.items():  # XLA counted the loop bodies once
         n_set = config.n_quantiles if config.gap_weight == "count" else config.grid_size
         column = bench.penalty_column_flops(config) / 1e9
-        results[name]["gflop"] = results[WHOLE_SET]["gflop"] + column * (4 * visited
-                                                                          - 3 * n_set)
+        results[name]["gflop"] = results[WHOLE_SET]["gflop"] + column * 3 * (visited - n_set)
         results[name]["gflops_per_s"] = results[name]["gflop"] / results[name]["seconds"]
         results[name]["fractions_visited"] = visited
     whole = bench.bench_case(case_name, case, scan_steps=2, repeats=repeats)

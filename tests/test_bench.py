@@ -53,7 +53,7 @@ def test_every_case_builds_a_valid_config():
 def test_by_fraction_flops_matches_the_third_layer_of_the_full_set_program():
     """The loop's correction is built from one fraction's third-layer matmul; XLA's count of
     the full-set penalty (forward + backward) must be about 3 N of them (the third layer
-    dominates at this width), and the correction follows 4 V - 3 N."""
+    dominates at this width), and the correction follows 3 V - 3 N."""
     from mqncqr.algos import mqn_cqr
     from mqncqr.fractions import sample_fractions
 
@@ -73,10 +73,33 @@ def test_by_fraction_flops_matches_the_third_layer_of_the_full_set_program():
     assert 3 * 8 * column <= cost["flops"] <= 1.5 * 3 * 8 * column
     on = dataclasses.replace(config, penalty_by_fraction=True)
     assert bench.by_fraction_flops(config) == 0.0
-    assert bench.by_fraction_flops(on) == column * (4 * 4.5 - 3 * 8)
+    assert bench.by_fraction_flops(on) == column * 3 * (4.5 - 8)
     width = dataclasses.replace(on, anchor="median", gap_weight="width", grid_size=8)
-    assert bench.by_fraction_flops(width) == column * (4 * 8 - 3 * 8)
+    assert bench.by_fraction_flops(width) == 0.0
     assert bench.by_fraction_flops(dataclasses.replace(on, anchor="median")) is None
+
+
+def test_the_by_fraction_gaps_run_three_third_layer_passes_per_fraction():
+    """XLA's count of the compiled by-fraction gaps, whose loop bodies it counts once: the
+    forward loop's third-layer matmul and the backward loop's two (the forward's outputs are
+    kept, so the backward's recomputed forward is dead code): 3 of one fraction's matmuls and
+    a little more, where recomputing would make it 4. At width 512 the matmuls dominate."""
+    from mqncqr.algos import mqn_cqr
+    from mqncqr.fractions import sample_fractions
+
+    config = mqn_cqr.MQNCQRConfig(**dict(bench.RELEASED_MQN), hidden=512, embed_dim=8,
+                                  n_quantiles=4, batch_size=8, num_penalty_actions=2)
+    critic = config.critic_net
+    params = critic.init(jax.random.PRNGKey(0), 3, 2)
+    obs, ood, log_q = jnp.ones((8, 3)), jnp.zeros((8, 6, 2)), jnp.zeros((8, 6))
+    pred = sample_fractions("iqn", jax.random.PRNGKey(1), 8, 4)
+    fractions, index = mqn_cqr.penalty_fraction(config, jax.random.PRNGKey(2), pred, (8, 6))
+    grad = jax.grad(lambda p: jnp.sum(mqn_cqr.penalty_gaps(
+        config, critic, p, obs, ood, log_q, fractions, index, jnp.zeros((2, 8, 4)))))
+    cost = jax.jit(grad).lower(params).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list | tuple) else cost
+    column = 2 * 2 * 8 * 6 * 512**2
+    assert 3 * column <= cost["flops"] <= 3.5 * column
 
 
 def test_compiled_ms_runs_one_warm_up_then_repeats_times_rounds_calls():

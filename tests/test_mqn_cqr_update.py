@@ -16,6 +16,7 @@ from mqncqr import networks
 from mqncqr.algos import mqn_cqr
 from mqncqr.algos.common import soft_update
 from mqncqr.algos.mqn_cqr import Batch, MQNCQRConfig
+from mqncqr.losses import cql_gap
 
 OBS_DIM, ACT_DIM, BATCH = 3, 2, 16
 TINY = dict(hidden=32, embed_dim=16, actor_hidden=32, n_quantiles=8, n_target_quantiles=8,
@@ -322,6 +323,54 @@ def test_penalty_by_fraction_equals_the_whole_set(overrides, monkeypatch):
     np.testing.assert_allclose(z, z_ref, rtol=1e-5, atol=1e-5)
     for a, b in zip(g_ref, g, strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
+
+
+def _penalty_gaps(config, state, obs, ood, log_q):
+    """The gaps of `penalty_gaps` under `config`, and the critic gradients of a nonlinear
+    function of them (so that each critic's cotangent differs)."""
+    pred = mqn_cqr.sample_fractions(config.fraction_scheme, jax.random.PRNGKey(0), BATCH,
+                                    config.n_quantiles)
+    fractions, index = mqn_cqr.penalty_fraction(config, jax.random.PRNGKey(1), pred,
+                                                ood.shape[:2])
+    acts = jnp.asarray(np.random.default_rng(3).uniform(-1, 1, (BATCH, ACT_DIM)), jnp.float32)
+
+    def total(params):
+        z_data = config.critic_net.quantiles(params, obs, acts, pred)  # [E, B, N]
+        gaps = mqn_cqr.penalty_gaps(config, config.critic_net, params, obs, ood, log_q,
+                                    fractions, index, z_data)
+        return jnp.sum(jnp.sin(gaps) * jnp.arange(1.0, 3.0)), (gaps, z_data)
+
+    (_, aux), grads = jax.jit(jax.value_and_grad(total, has_aux=True))(state.critic_params)
+    return aux + (fractions, index), _leaves(grads)
+
+
+@pytest.mark.parametrize("overrides", [dict(), RELEASED, dict(RELEASED, anchor="median"),
+                                       dict(RELEASED, penalty="paper"), dict(penalty="paper")])
+def test_penalty_gaps_by_fraction_equal_the_whole_set(overrides, monkeypatch):
+    """The by-fraction gaps (their gradient computed with them, block by block) against the
+    whole set at once and against `losses.cql_gap` / the plain mean: same gaps, same
+    gradients."""
+    state = _initial_state("mqn")
+    rng = np.random.default_rng(13)
+    obs = jnp.asarray(rng.standard_normal((BATCH, OBS_DIM)), jnp.float32)
+    ood = jnp.asarray(rng.uniform(-1, 1, (BATCH, 6, ACT_DIM)), jnp.float32)
+    log_q = jnp.asarray(rng.normal(size=(BATCH, 6)), jnp.float32)
+    whole = _config(**overrides, penalty_by_fraction=False)
+    (gaps_ref, z_data, fractions, index), g_ref = _penalty_gaps(whole, state, obs, ood, log_q)
+    z_ood = mqn_cqr.penalty_values(whole, whole.critic_net, state.critic_params, obs, ood,
+                                   fractions, index)  # [E, B, M]
+    if whole.penalty == "cql":
+        direct = [float(cql_gap(z_ood[e], log_q, z_data[e])) for e in range(2)]
+    else:
+        direct = np.asarray(z_ood).mean(axis=(1, 2))
+    np.testing.assert_allclose(gaps_ref, direct, rtol=1e-5, atol=1e-5)
+    monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
+    for blocks in (1, 4):
+        config = _config(**overrides, penalty_batch_blocks=blocks)
+        (gaps, *_), g = _penalty_gaps(config, state, obs, ood, log_q)
+        np.testing.assert_allclose(gaps, gaps_ref, rtol=1e-5, atol=1e-5)
+        for a, b in zip(g_ref, g, strict=True):
+            np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
 
 
 @given(batch=st.integers(1, 300), actions=st.integers(1, 40), most=st.integers(1, 16),

@@ -487,6 +487,105 @@ def test_read_index_never_visits_fractions_past_the_bottom_anchors_index(mqn_par
     np.testing.assert_allclose(z, z_whole, rtol=1e-5, atol=1e-5)
 
 
+def _logsumexp_per_state(z, log_q):  # a CQL-like reduction: [b, M] -> scalar
+    return jnp.sum(jax.nn.logsumexp(z - log_q, -1))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _reduced_both_ways(kind, blocks, plain_sum, params, obs, act, tau, index, log_q):
+    """Per member, the sum over states of a reduction of Z[..., index]: by the whole set and
+    by read_index_reduced, with the gradients of a nonlinear function of them."""
+    critic = _critic(kind=kind[0], anchor=kind[1], gap_weight=kind[2], nonneg=kind[3])
+    reduce = (lambda z, _: jnp.sum(z)) if plain_sum else _logsumexp_per_state
+
+    def whole(p):  # [E]
+        z = critic.quantiles(p, obs[:, None, :], act, Fractions(tau, jnp.ones_like(tau),
+                                                                True))[..., index]
+        return jax.vmap(lambda ze: reduce(ze, log_q))(z)
+
+    reduced = lambda p: critic.read_index_reduced(  # noqa: E731
+        p, obs, act, tau, index, reduce, log_q, blocks)
+    out = []
+    for read in (whole, reduced):
+        loss = lambda p, read=read: (jnp.sum(jnp.sin(read(p)) * jnp.arange(1.0, 3.0)),  # noqa: E731
+                                     read(p))
+        (_, v), grads = jax.value_and_grad(loss, has_aux=True)(params)
+        out.append((v, grads))
+    return out
+
+
+@pytest.mark.parametrize("kind", _KINDS)
+@settings(max_examples=4, deadline=None)
+@given(seed=SEEDS, index=st.integers(0, 7), shared=st.booleans(),
+       blocks=st.sampled_from([1, 2, 4]), plain_sum=st.booleans())
+def test_read_index_reduced_equals_reducing_the_whole_set(mqn_params, iqn_params, kind, seed,
+                                                          index, shared, blocks, plain_sum):
+    """The value and its gradient computed together, block by block, from the kept outputs:
+    the same numbers as reducing the whole set's Z[..., index], for every critic option,
+    fractions per state or shared, any number of blocks."""
+    params = iqn_params if kind[0] == "iqn" else mqn_params
+    rng = np.random.default_rng(seed)
+    obs = rng.standard_normal((4, OBS)).astype(np.float32)
+    act = rng.uniform(-1, 1, (4, 3, ACT)).astype(np.float32)
+    log_q = rng.normal(size=(4, 3)).astype(np.float32)
+    tau = np.sort(rng.uniform(0.01, 0.99, (1 if shared else 4, 1, 8)), axis=-1).astype(
+        np.float32)
+    (v_whole, g_whole), (v_red, g_red) = _reduced_both_ways(kind, blocks, plain_sum, params,
+                                                            obs, act, tau, index, log_q)
+    assert v_red.shape == (2,)
+    np.testing.assert_allclose(v_red, v_whole, rtol=1e-5, atol=1e-5)
+    for a, b in zip(jax.tree.leaves(g_whole), jax.tree.leaves(g_red), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
+
+
+def test_read_index_reduced_under_a_vmap_equals_each_lane_alone(mqn_params):
+    """Under a vmap (over seeds) every lane's loop runs over the union of the lanes' ranges
+    (an unbatched loop): each lane's value and gradient are still its own, for lanes reading
+    different indices of different sets with different parameters."""
+    critic = _critic(anchor="bottom", gap_weight="count", nonneg="relu")
+    rng = np.random.default_rng(9)
+    lanes = 3
+    params = jax.tree.map(lambda p: jnp.stack([p + 0.1 * i for i in range(lanes)]),
+                          mqn_params)
+    obs = rng.standard_normal((lanes, 4, OBS)).astype(np.float32)
+    act = rng.uniform(-1, 1, (lanes, 4, 3, ACT)).astype(np.float32)
+    log_q = rng.normal(size=(lanes, 4, 3)).astype(np.float32)
+    tau = np.sort(rng.uniform(0.01, 0.99, (lanes, 4, 1, 8)), axis=-1).astype(np.float32)
+    index = np.array([1, 6, 3])
+
+    def lane(p, o, a, t, k, q):  # -> ([E], gradient)
+        f = lambda p: jnp.sum(jnp.sin(critic.read_index_reduced(  # noqa: E731
+            p, o, a, t, k, _logsumexp_per_state, q, 2)))
+        return jax.value_and_grad(f)(p)
+
+    together = jax.jit(jax.vmap(lane))(params, obs, act, tau, index, log_q)
+    for i in range(lanes):
+        alone = jax.jit(lane)(*jax.tree.map(lambda x, i=i: x[i],
+                                            (params, obs, act, tau, index, log_q)))
+        for a, b in zip(jax.tree.leaves(alone),
+                        jax.tree.leaves(jax.tree.map(lambda x, i=i: x[i], together)),
+                        strict=True):
+            np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(a).max()))
+
+
+def test_read_index_reduced_never_visits_fractions_past_the_bottom_anchors_index(mqn_params):
+    """As read_index: NaN fractions after k poison neither the value nor the gradient."""
+    rng = np.random.default_rng(5)
+    obs = rng.standard_normal((4, OBS)).astype(np.float32)
+    act = rng.uniform(-1, 1, (4, 3, ACT)).astype(np.float32)
+    log_q = np.zeros((4, 3), np.float32)
+    tau = np.sort(rng.uniform(0.01, 0.99, (4, 1, 8)), axis=-1).astype(np.float32)
+    poisoned = tau.copy()
+    poisoned[..., 4:] = np.nan
+    kind = ("mqn", "bottom", "count", "relu")
+    (v_whole, g_whole), _ = _reduced_both_ways(kind, 2, False, mqn_params, obs, act, tau, 3,
+                                               log_q)
+    _, (v, g) = _reduced_both_ways(kind, 2, False, mqn_params, obs, act, poisoned, 3, log_q)
+    np.testing.assert_allclose(v, v_whole, rtol=1e-5, atol=1e-5)
+    for a, b in zip(jax.tree.leaves(g_whole), jax.tree.leaves(g), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
+
+
 @settings(max_examples=10, deadline=None)
 @given(data=st.data())
 def test_weighted_column_sum_gradients_match_the_direct_sum(data):

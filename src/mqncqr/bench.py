@@ -196,10 +196,11 @@ def penalty_column_flops(config) -> float:
 
 def by_fraction_flops(config) -> float | None:
     """Expected FLOP the by-fraction penalty runs minus those of the full-set program it
-    replaces. The loop visits V of the set's N fractions and runs 4 third-layer matmul
-    passes on each (forward, recomputed forward, two backward) where the full set runs 3 on
-    all N; the rest of the penalty is the same. 0 when the loop is not used, None when V is
-    not known in closed form (the median anchor under `count`)."""
+    replaces. The loop visits V of the set's N fractions and runs 3 third-layer matmul
+    passes on each (forward, two backward: `Critic.read_index_reduced` keeps the forward's
+    outputs) where the full set runs 3 on all N; the rest of the penalty is the same. 0 when
+    the loop is not used, None when V is not known in closed form (the median anchor under
+    `count`)."""
     if (not getattr(config, "penalty_by_fraction", False) or config.critic != "mqn"
             or config.penalty == "none"):
         return 0.0
@@ -210,7 +211,7 @@ def by_fraction_flops(config) -> float | None:
         n_set, visited = config.n_quantiles, (config.n_quantiles + 1) / 2
     else:
         return None
-    return column * (4 * visited - 3 * n_set)
+    return column * 3 * (visited - n_set)
 
 
 def setup(case: Case, data_size: int = 100_000):

@@ -36,8 +36,12 @@ def cql_gap(z_ood, log_q, z_data):
     z_data: [B, N] Z of the dataset action at the prediction fractions.
     gap = E_s[logsumexp_m (z_ood - log_q)] - E_{(s,a)~D}[mean_i z_data].
     """
-    ood = jax.nn.logsumexp(z_ood - jax.lax.stop_gradient(log_q), axis=-1)  # [B]
-    return jnp.mean(ood) - jnp.mean(z_data)
+    return jnp.mean(cql_ood_logsumexp(z_ood, log_q)) - jnp.mean(z_data)
+
+
+def cql_ood_logsumexp(z_ood, log_q):
+    """The gap's first term per state: logsumexp_m (z_ood - log_q). [..., M] -> [...]."""
+    return jax.nn.logsumexp(z_ood - jax.lax.stop_gradient(log_q), axis=-1)
 
 
 def lagrange_alpha(log_alpha_prime, max_value: float = 1e6):

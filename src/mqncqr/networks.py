@@ -335,6 +335,37 @@ class Critic:
         return jax.vmap(one)(params)
 
 
+    def read_index_reduced(self, params, obs, act, tau, index, reduce, data, blocks: int):
+        """sum over the batch of reduce(Z[..., index] of each state's M actions), per member.
+
+        obs [B, S], act [B, M, A], tau [B or 1, 1, N] sorted (1: shared by every state, as
+        tau_c's grid), data: arrays [B, ...] that `reduce` reads (never differentiated);
+        reduce(z [b, M], data of those b states) -> a scalar that adds up over states (a CQL
+        logsumexp, a plain sum). Returns [E]: the same number as summing `reduce` over
+        ``read_index(...)`` (tests/test_networks.py), and the same parameter gradient.
+
+        It is computed for a penalty's gradient: the value is a scalar per member, so its
+        gradient is computed with it, block of states after block (`blocks` of B / blocks
+        states), and the backward pass only scales it by the incoming cotangent. Each block
+        stores its visited fractions' third-layer outputs in a buffer that every block reuses,
+        and back-propagates them while they are still in cache: 3 matmul passes per visited
+        fraction instead of the 4 of :func:`weighted_column_sum`, and none of the blocks'
+        residuals are kept for a later backward pass (docs/performance.md).
+        """
+        module = self.module
+        weights = jax.lax.stop_gradient(self.offset_weights(tau, index))  # [B|1, 1, N]
+        parts = _ColumnParts(
+            features=lambda p, o, a: module.apply(
+                p, o, a, method=lambda m, o, a: m.QuantileTrunk_0.state_action_features(o, a)),
+            base=(lambda p, o, a: module.apply(p, o, a, method="base")[..., 0])
+            if self.kind == "mqn" else None,
+            mix=lambda p, s, t: module.apply(
+                p, s, t, method=lambda m, s, t: m.QuantileTrunk_0.mix_at(s, t)),
+            column=lambda p, y: module.apply(p, y, method=lambda m, y: m.column(y)),
+            reduce=reduce, blocks=blocks, hidden=self.hidden)
+        return jax.vmap(lambda p: _reduced_read(parts, p, obs, act, tau, weights, data))(params)
+
+
 def _column_range(weights):
     """First and last fraction (last axis) with a non-zero weight for any input."""
     used = jnp.any(weights != 0, axis=tuple(range(weights.ndim - 1)))  # [N]
@@ -353,8 +384,8 @@ def weighted_column_sum(column, params, psi, tau, weights):
     even their fraction features. The backward pass recomputes each visited fraction's
     forward: one more forward pass (4 column matmul passes per fraction instead of 3), but
     every tensor stays the size of one fraction and nothing of size N is carried. (Keeping
-    the matmul outputs for the backward pass instead was tried three times and never paid:
-    scripts/penalty_store_probe.py, docs/performance.md.)
+    the outputs until a later backward pass never paid, scripts/penalty_store_probe.py; a
+    penalty's gap keeps them for one block at a time instead: `Critic.read_index_reduced`.)
     """
     return _column_sum_forward(column, params, psi, tau, weights)
 
@@ -396,6 +427,110 @@ def _column_sum_bwd(column, residuals, cotangent):
 
 
 weighted_column_sum.defvjp(_column_sum_fwd, _column_sum_bwd)
+
+
+@dataclasses.dataclass(frozen=True)
+class _ColumnParts:
+    """The stages of one critic's penalty read (static arguments of `_reduced_read`)."""
+
+    features: object  # (params, obs [b, M, S], act [b, M, A]) -> psi [b, M, H]
+    base: object  # (params, obs, act) -> [b, M], or None (IQN)
+    mix: object  # (params, psi, tau_j) -> third-layer output y [b, M, H]
+    column: object  # (params, y) -> the fraction's column [b, M]
+    reduce: object  # (z [b, M], data) -> scalar
+    blocks: int
+    hidden: int
+
+
+@jax.custom_batching.custom_vmap
+def _loop_range(weights):
+    """`_column_range` of the weights; under a `vmap` (over seeds), the union of every
+    lane's range, unbatched. Fractions outside a lane's own range carry zero weight there and
+    add exact zeros to its value and gradient, and an unbatched loop condition spares the
+    select that JAX puts on every carried value of a batched one, the kept outputs
+    included."""
+    return _column_range(weights)
+
+
+@_loop_range.def_vmap
+def _loop_range_vmap(axis_size, in_batched, weights):
+    del axis_size
+    if not in_batched[0]:
+        return _column_range(weights), (False, False)
+    first, last = jax.vmap(_column_range)(weights)  # [lanes]
+    return (jnp.min(first), jnp.max(last)), (False, False)
+
+
+def _reduced_read_with_gradient(parts: _ColumnParts, params, obs, act, tau, weights, data):
+    """(sum of reduce over the blocks, its gradient in params), one block after another."""
+    blocks = parts.blocks
+    b, m = obs.shape[0] // blocks, act.shape[1]
+    split = lambda x: x.reshape((blocks, b) + x.shape[1:])  # noqa: E731
+    shared = tau.shape[0] == 1  # one set for every state: embedded once, never split
+    first, last = _loop_range(weights)
+    zeros = jax.tree.map(jnp.zeros_like, params)
+
+    def block(carry, xs):
+        outputs, grads, total = carry
+        o, a, d = xs[0], xs[1], xs[2]
+        t, w = (tau, weights) if shared else (xs[3], xs[4])
+        o = jnp.broadcast_to(o[:, None, :], (b, m, o.shape[-1]))  # [b, M, S]
+        psi, psi_vjp = jax.vjp(lambda p: parts.features(p, o, a), params)  # [b, M, H]
+
+        def forward(state):  # one visited fraction: keep its third-layer output
+            j, z, outputs = state
+            y = jnp.broadcast_to(parts.mix(params, psi, jnp.take(t, j, axis=-1)), psi.shape)
+            outputs = jax.lax.dynamic_update_index_in_dim(outputs, y, j, 0)
+            return j + 1, z + jnp.take(w, j, axis=-1) * parts.column(params, y), outputs
+
+        _, z, outputs = jax.lax.while_loop(lambda state: state[0] <= last, forward,
+                                           (first, jnp.zeros((b, m), psi.dtype), outputs))
+        g_base = zeros
+        if parts.base is not None:
+            base, base_vjp = jax.vjp(lambda p: parts.base(p, o, a), params)  # [b, M]
+            z = z + base
+        value, reduce_vjp = jax.vjp(lambda z: parts.reduce(z, d), z)
+        (dz,) = reduce_vjp(jnp.ones_like(value))  # [b, M]
+        if parts.base is not None:
+            (g_base,) = base_vjp(dz)
+
+        def backward(state):  # from the kept output: no forward matmul again
+            j, g, g_psi = state
+            w_j, t_j = jnp.take(w, j, axis=-1), jnp.take(t, j, axis=-1)
+            y = jax.lax.dynamic_index_in_dim(outputs, j, 0, keepdims=False)
+            g_column, g_y = jax.vjp(parts.column, params, y)[1](w_j * dz)
+            g_mix, g_s = jax.vjp(lambda p, s: parts.mix(p, s, t_j), params, psi)[1](g_y)
+            return j + 1, jax.tree.map(lambda *x: x[0] + x[1] + x[2], g, g_column, g_mix), \
+                g_psi + g_s
+
+        _, g, g_psi = jax.lax.while_loop(lambda state: state[0] <= last, backward,
+                                         (first, zeros, jnp.zeros_like(psi)))
+        (g_features,) = psi_vjp(g_psi)
+        grads = jax.tree.map(lambda *x: x[0] + x[1] + x[2] + x[3], grads, g, g_base, g_features)
+        return (outputs, grads, total + value), None
+
+    xs = (split(obs), split(act), jax.tree.map(split, data))
+    if not shared:
+        xs = xs + (split(tau), split(weights))
+    outputs = jnp.zeros((tau.shape[-1], b, m, parts.hidden), obs.dtype)  # [N, b, M, H]
+    (_, grads, total), _ = jax.lax.scan(block, (outputs, zeros, jnp.zeros((), obs.dtype)), xs)
+    return total, grads
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _reduced_read(parts, params, obs, act, tau, weights, data):
+    return _reduced_read_with_gradient(parts, params, obs, act, tau, weights, data)[0]
+
+
+def _reduced_read_fwd(parts, params, obs, act, tau, weights, data):
+    return _reduced_read_with_gradient(parts, params, obs, act, tau, weights, data)
+
+
+def _reduced_read_bwd(parts, grads, cotangent):
+    return (jax.tree.map(lambda g: g * cotangent, grads),) + (None,) * 5
+
+
+_reduced_read.defvjp(_reduced_read_fwd, _reduced_read_bwd)
 
 
 RELEASED_CRITIC = dict(anchor="bottom", gap_weight="count", nonneg="relu")

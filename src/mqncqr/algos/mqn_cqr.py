@@ -27,7 +27,7 @@ from mqncqr.diagnostics import crossing_ratio, tail_means
 from mqncqr.fractions import SCHEMES, Fractions, fixed_fractions, sample_fractions
 from mqncqr.losses import (
     conservative_term,
-    cql_gap,
+    cql_ood_logsumexp,
     lagrange_alpha,
     lagrange_loss,
     quantile_huber_loss,
@@ -124,7 +124,8 @@ class MQNCQRConfig:
     penalty_by_fraction: bool = True
     """MQN: read the penalty's quantile (an index of a full sorted set under `count`, tau_c
     through its grid under `width`) one fraction at a time, visiting only the fractions it
-    depends on (j <= index under the bottom anchor), in blocks of the batch: the same values
+    depends on (j <= index under the bottom anchor), in blocks of the batch, the gap's
+    gradient computed with it block by block (`Critic.read_index_reduced`): the same gaps
     and gradients as evaluating the whole set at once (off), faster and far smaller here."""
     penalty_batch_blocks: int = 8
     """Most blocks of the batch for `penalty_by_fraction` (see `networks.block_count`): small
@@ -234,6 +235,19 @@ def penalty_fraction(config: MQNCQRConfig, key, pred: Fractions, lead: tuple) ->
     return Fractions(tau, jnp.ones_like(tau), full=False), 0
 
 
+def _by_fraction_reading(config: MQNCQRConfig, critic: Critic, fractions: Fractions, index,
+                         batch: int, m: int):
+    """(fractions of a full sorted set, index into it, blocks of the batch) for reading the
+    penalty one fraction at a time, or None when `penalty_by_fraction` does not apply."""
+    if not (config.penalty_by_fraction and config.critic == "mqn"):
+        return None
+    tau = fractions.tau
+    if not fractions.full:  # `width`: tau_c through the grid between the anchor and it
+        tau, index = critic.grid_union(tau)
+        index = index[..., 0]
+    return tau, index, block_count(batch, m, config.penalty_batch_blocks)
+
+
 def penalty_values(config: MQNCQRConfig, critic: Critic, params, obs, ood_action,
                    fractions: Fractions, index):
     """Z_k(s, a_m, tau_c) of every sampled action. obs [B, S], ood_action [B, M, A] -> [E, B, M].
@@ -246,12 +260,8 @@ def penalty_values(config: MQNCQRConfig, critic: Critic, params, obs, ood_action
     more forward pass of the penalty.
     """
     batch, m = ood_action.shape[:2]
-    if config.penalty_by_fraction and config.critic == "mqn":
-        tau = fractions.tau
-        if not fractions.full:  # `width`: tau_c through the grid between the anchor and it
-            tau, index = critic.grid_union(tau)
-            index = index[..., 0]
-        blocks = block_count(batch, m, config.penalty_batch_blocks)
+    if by_fraction := _by_fraction_reading(config, critic, fractions, index, batch, m):
+        tau, index, blocks = by_fraction
         split = lambda x: x.reshape((blocks, x.shape[0] // blocks) + x.shape[1:])  # noqa: E731
         shared = tau.shape[0] == 1  # one set for every state (tau_c's grid): embedded once
         blocked = (split(obs), split(ood_action)) + (() if shared else (split(tau),))
@@ -269,6 +279,34 @@ def penalty_values(config: MQNCQRConfig, critic: Critic, params, obs, ood_action
     split = jnp.moveaxis(ood_action.reshape(batch, chunks, m // chunks, -1), 1, 0)
     values = jax.lax.map(jax.checkpoint(read), split)  # [chunks, E, B, m / chunks]
     return jnp.moveaxis(values, 0, 2).reshape(values.shape[1], batch, m)
+
+
+def penalty_gaps(config: MQNCQRConfig, critic: Critic, params, obs, ood_action, ood_logq,
+                 fractions: Fractions, index, z_data):
+    """The conservative gap of every critic (SPEC 2.4). -> [E].
+
+    `cql`: E_s[logsumexp_m (Z_k(s, a_m, tau_c) - log q(a_m))] - E[mean_i Z(s, a, tau_i)] of
+    the dataset actions (`cql_gap`); `paper` (eq. 15): the mean of Z_k(s, a, tau_c) over the
+    sampled actions. obs [B, S], ood_action [B, M, A], ood_logq [B, M], z_data [E, B, N].
+    With `penalty_by_fraction` on an MQN, the sampled actions' term is read by
+    :meth:`Critic.read_index_reduced`, which computes its gradient with it, block by block
+    (the same numbers as `penalty_values`, tests/test_mqn_cqr_update.py).
+    """
+    batch, m = ood_action.shape[:2]
+    if config.penalty == "cql":
+        per_state = cql_ood_logsumexp  # (z [..., M], log q [..., M]) -> [...]
+        data_term = jnp.mean(z_data, axis=(1, 2))  # [E]
+    else:
+        per_state = lambda z, log_q: jnp.mean(z, axis=-1)  # noqa: E731
+        data_term = 0.0
+    if by_fraction := _by_fraction_reading(config, critic, fractions, index, batch, m):
+        tau, index, blocks = by_fraction
+        total = critic.read_index_reduced(
+            params, obs, ood_action, tau, index,
+            lambda z, log_q: jnp.sum(per_state(z, log_q)), ood_logq, blocks)  # [E]
+        return total / batch - data_term
+    z_ood = penalty_values(config, critic, params, obs, ood_action, fractions, index)
+    return jnp.mean(per_state(z_ood, ood_logq), axis=1) - data_term  # [E, B, M] -> [E]
 
 
 def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
@@ -321,14 +359,12 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
         penalty = jnp.asarray(0.0)
         if config.penalty != "none":
             with jax.named_scope("penalty"):
-                z_ood = penalty_values(config, critic, critic_params, batch.obs, ood_action,
-                                       ood_fractions, ood_index)  # [E, B, M']
+                gaps = penalty_gaps(config, critic, critic_params, batch.obs, ood_action,
+                                    ood_logq, ood_fractions, ood_index, z)  # [E]
             if config.penalty == "cql":
-                gaps = jax.vmap(cql_gap, in_axes=(0, None, 0))(z_ood, ood_logq, z)  # [E]
                 penalty = conservative_term(gaps, state.log_alpha_prime, config.min_z_weight,
                                             config.lagrange_threshold)
             else:  # eq. 15: push Z of policy actions down
-                gaps = jnp.mean(z_ood, axis=(1, 2))  # [E]
                 penalty = config.min_z_weight * jnp.sum(gaps)
         loss = jnp.sum(qr) + penalty
         return loss, (jnp.mean(qr), gaps)
