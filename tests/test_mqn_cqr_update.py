@@ -364,13 +364,12 @@ def test_penalty_gaps_by_fraction_equal_the_whole_set(overrides, monkeypatch):
     else:
         direct = np.asarray(z_ood).mean(axis=(1, 2))
     np.testing.assert_allclose(gaps_ref, direct, rtol=1e-5, atol=1e-5)
-    monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
-    for blocks in (1, 4):
-        config = _config(**overrides, penalty_batch_blocks=blocks)
-        (gaps, *_), g = _penalty_gaps(config, state, obs, ood, log_q)
-        np.testing.assert_allclose(gaps, gaps_ref, rtol=1e-5, atol=1e-5)
-        for a, b in zip(g_ref, g, strict=True):
-            np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
+    monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)  # 4 blocks (1: tests/test_networks.py)
+    config = _config(**overrides, penalty_batch_blocks=4)
+    (gaps, *_), g = _penalty_gaps(config, state, obs, ood, log_q)
+    np.testing.assert_allclose(gaps, gaps_ref, rtol=1e-5, atol=1e-5)
+    for a, b in zip(g_ref, g, strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
 
 
 @given(batch=st.integers(1, 300), actions=st.integers(1, 40), most=st.integers(1, 16),

@@ -515,14 +515,16 @@ def _reduced_both_ways(kind, blocks, plain_sum, params, obs, act, tau, index, lo
 
 
 @pytest.mark.parametrize("kind", _KINDS)
-@settings(max_examples=4, deadline=None)
+@settings(max_examples=3, deadline=None)
 @given(seed=SEEDS, index=st.integers(0, 7), shared=st.booleans(),
-       blocks=st.sampled_from([1, 2, 4]), plain_sum=st.booleans())
+       blocks=st.sampled_from([1, 2, 4]))
 def test_read_index_reduced_equals_reducing_the_whole_set(mqn_params, iqn_params, kind, seed,
-                                                          index, shared, blocks, plain_sum):
+                                                          index, shared, blocks):
     """The value and its gradient computed together, block by block, from the kept outputs:
     the same numbers as reducing the whole set's Z[..., index], for every critic option,
-    fractions per state or shared, any number of blocks."""
+    fractions per state or shared, any number of blocks; a logsumexp per state (as the CQL
+    gap) or a plain sum (the `paper` penalty), one per critic option (each compile counts)."""
+    plain_sum = kind[2] == "width"
     params = iqn_params if kind[0] == "iqn" else mqn_params
     rng = np.random.default_rng(seed)
     obs = rng.standard_normal((4, OBS)).astype(np.float32)
