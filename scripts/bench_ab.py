@@ -39,8 +39,6 @@ def program(case: bench.Case):
 
 def run(case_name: str, field: str, values: list, calls: int) -> dict:
     case = bench.CASES[case_name]
-    if case.seeds > 1:
-        raise ValueError(f"{case_name}: compare on a single-seed case")
     programs = {}
     for value in values:
         fn, args, steps = program(dataclasses.replace(

@@ -540,6 +540,26 @@ def test_read_index_reduced_equals_reducing_the_whole_set(mqn_params, iqn_params
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
 
 
+@pytest.mark.parametrize("shared", [False, True])
+def test_read_index_reduced_without_a_gradient_gives_the_same_value(mqn_params, shared):
+    """Not differentiated, the reduced read takes only the forward loop (no gradient, no kept
+    outputs): the same value as under differentiation and as reducing the whole set."""
+    kind = ("mqn", "median", "count", "softplus")
+    critic = _critic(kind=kind[0], anchor=kind[1], gap_weight=kind[2], nonneg=kind[3])
+    rng = np.random.default_rng(21)
+    obs = rng.standard_normal((4, OBS)).astype(np.float32)
+    act = rng.uniform(-1, 1, (4, 3, ACT)).astype(np.float32)
+    log_q = rng.normal(size=(4, 3)).astype(np.float32)
+    tau = np.sort(rng.uniform(0.01, 0.99, (1 if shared else 4, 1, 8)), axis=-1).astype(
+        np.float32)
+    value = jax.jit(lambda p: critic.read_index_reduced(
+        p, obs, act, tau, 5, _logsumexp_per_state, log_q, 2))(mqn_params)
+    (v_whole, _), (v_differentiated, _) = _reduced_both_ways(kind, 2, False, mqn_params, obs,
+                                                             act, tau, 5, log_q)
+    np.testing.assert_allclose(value, v_whole, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(value, v_differentiated, rtol=1e-5, atol=1e-5)
+
+
 def test_read_index_reduced_under_a_vmap_equals_each_lane_alone(mqn_params):
     """Under a vmap (over seeds) every lane's loop runs over the union of the lanes' ranges
     (an unbatched loop): each lane's value and gradient are still its own, for lanes reading

@@ -314,22 +314,17 @@ class Critic:
         Each visited fraction's features phi(tau_j) are computed inside the loop, so the
         skipped ones are never embedded either.
         """
-        module = self.module
         inputs = jnp.broadcast_shapes(obs.shape[:-1], act.shape[:-1])
         obs = jnp.broadcast_to(obs, inputs + obs.shape[-1:])
         act = jnp.broadcast_to(act, inputs + act.shape[-1:])
         weights = jax.lax.stop_gradient(self.offset_weights(tau, index))  # [..., N]
-
-        def column_at(p, psi, tau_j):  # one fraction's column, its features included -> [...]
-            return module.apply(p, psi, tau_j, method=lambda m, s, t: m.column(
-                m.QuantileTrunk_0.mix_at(s, t)))
+        parts = self._column_parts()
 
         def one(p):  # one ensemble member -> [...]
-            psi = module.apply(p, obs, act, method=lambda m, o, a:
-                               m.QuantileTrunk_0.state_action_features(o, a))  # [..., H]
-            total = weighted_column_sum(column_at, p, psi, tau, weights)
-            if self.kind == "mqn":
-                total = total + module.apply(p, obs, act, method="base")[..., 0]
+            psi = parts.features(p, obs, act)  # [..., H]
+            total = weighted_column_sum(parts.column_at, p, psi, tau, weights)
+            if parts.base is not None:
+                total = total + parts.base(p, obs, act)
             return total
 
         return jax.vmap(one)(params)
@@ -352,9 +347,15 @@ class Critic:
         fraction instead of the 4 of :func:`weighted_column_sum`, and none of the blocks'
         residuals are kept for a later backward pass (docs/performance.md).
         """
-        module = self.module
         weights = jax.lax.stop_gradient(self.offset_weights(tau, index))  # [B|1, 1, N]
-        parts = _ColumnParts(
+        parts = self._column_parts(reduce, blocks)
+        return jax.vmap(lambda p: _reduced_read(parts, p, obs, act, tau, weights, data))(params)
+
+    def _column_parts(self, reduce=None, blocks: int = 1) -> _ColumnParts:
+        """The stages of one member's read by fraction (for `read_index` and its reduced
+        form)."""
+        module = self.module
+        return _ColumnParts(
             features=lambda p, o, a: module.apply(
                 p, o, a, method=lambda m, o, a: m.QuantileTrunk_0.state_action_features(o, a)),
             base=(lambda p, o, a: module.apply(p, o, a, method="base")[..., 0])
@@ -363,7 +364,6 @@ class Critic:
                 p, s, t, method=lambda m, s, t: m.QuantileTrunk_0.mix_at(s, t)),
             column=lambda p, y: module.apply(p, y, method=lambda m, y: m.column(y)),
             reduce=reduce, blocks=blocks, hidden=self.hidden)
-        return jax.vmap(lambda p: _reduced_read(parts, p, obs, act, tau, weights, data))(params)
 
 
 def _column_range(weights):
@@ -437,9 +437,12 @@ class _ColumnParts:
     base: object  # (params, obs, act) -> [b, M], or None (IQN)
     mix: object  # (params, psi, tau_j) -> third-layer output y [b, M, H]
     column: object  # (params, y) -> the fraction's column [b, M]
-    reduce: object  # (z [b, M], data) -> scalar
+    reduce: object  # (z [b, M], data) -> scalar, or None (`read_index`)
     blocks: int
     hidden: int
+
+    def column_at(self, params, psi, tau_j):  # mix and column: one fraction's column [b, M]
+        return self.column(params, self.mix(params, psi, tau_j))
 
 
 @jax.custom_batching.custom_vmap
@@ -461,20 +464,45 @@ def _loop_range_vmap(axis_size, in_batched, weights):
     return (jnp.min(first), jnp.max(last)), (False, False)
 
 
+def _state_blocks(parts: _ColumnParts, obs, act, tau, weights, data):
+    """(the blocks of states to scan over, block -> (obs [b, M, S], act, data, tau, weights))."""
+    blocks, batch = parts.blocks, act.shape[0]
+    split = lambda x: x.reshape((blocks, batch // blocks) + x.shape[1:])  # noqa: E731
+    shared = tau.shape[0] == 1  # one set for every state: embedded once, never split
+    xs = (split(obs), split(act), jax.tree.map(split, data))
+    if not shared:
+        xs = xs + (split(tau), split(weights))
+
+    def unpack(xs):
+        o, a, d = xs[:3]
+        t, w = (tau, weights) if shared else xs[3:]
+        return jnp.broadcast_to(o[:, None, :], a.shape[:2] + o.shape[-1:]), a, d, t, w
+
+    return xs, unpack
+
+
+def _reduced_read_value(parts: _ColumnParts, params, obs, act, tau, weights, data):
+    """The sum of reduce over the blocks, without its gradient (not differentiated)."""
+    xs, unpack = _state_blocks(parts, obs, act, tau, weights, data)
+
+    def block(xs):
+        o, a, d, t, w = unpack(xs)
+        z = _column_sum_forward(parts.column_at, params, parts.features(params, o, a), t, w)
+        return parts.reduce(z if parts.base is None else z + parts.base(params, o, a), d)
+
+    return jnp.sum(jax.lax.map(block, xs))
+
+
 def _reduced_read_with_gradient(parts: _ColumnParts, params, obs, act, tau, weights, data):
     """(sum of reduce over the blocks, its gradient in params), one block after another."""
-    blocks = parts.blocks
-    b, m = obs.shape[0] // blocks, act.shape[1]
-    split = lambda x: x.reshape((blocks, b) + x.shape[1:])  # noqa: E731
-    shared = tau.shape[0] == 1  # one set for every state: embedded once, never split
+    b, m = obs.shape[0] // parts.blocks, act.shape[1]
+    xs, unpack = _state_blocks(parts, obs, act, tau, weights, data)
     first, last = _loop_range(weights)
     zeros = jax.tree.map(jnp.zeros_like, params)
 
     def block(carry, xs):
         outputs, grads, total = carry
-        o, a, d = xs[0], xs[1], xs[2]
-        t, w = (tau, weights) if shared else (xs[3], xs[4])
-        o = jnp.broadcast_to(o[:, None, :], (b, m, o.shape[-1]))  # [b, M, S]
+        o, a, d, t, w = unpack(xs)  # [b, M, S], [b, M, A], ...
         psi, psi_vjp = jax.vjp(lambda p: parts.features(p, o, a), params)  # [b, M, H]
 
         def forward(state):  # one visited fraction: keep its third-layer output
@@ -509,9 +537,6 @@ def _reduced_read_with_gradient(parts: _ColumnParts, params, obs, act, tau, weig
         grads = jax.tree.map(lambda *x: x[0] + x[1] + x[2] + x[3], grads, g, g_base, g_features)
         return (outputs, grads, total + value), None
 
-    xs = (split(obs), split(act), jax.tree.map(split, data))
-    if not shared:
-        xs = xs + (split(tau), split(weights))
     outputs = jnp.zeros((tau.shape[-1], b, m, parts.hidden), obs.dtype)  # [N, b, M, H]
     (_, grads, total), _ = jax.lax.scan(block, (outputs, zeros, jnp.zeros((), obs.dtype)), xs)
     return total, grads
@@ -519,7 +544,7 @@ def _reduced_read_with_gradient(parts: _ColumnParts, params, obs, act, tau, weig
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
 def _reduced_read(parts, params, obs, act, tau, weights, data):
-    return _reduced_read_with_gradient(parts, params, obs, act, tau, weights, data)[0]
+    return _reduced_read_value(parts, params, obs, act, tau, weights, data)
 
 
 def _reduced_read_fwd(parts, params, obs, act, tau, weights, data):
