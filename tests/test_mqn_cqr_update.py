@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -16,7 +17,8 @@ from mqncqr import networks
 from mqncqr.algos import mqn_cqr
 from mqncqr.algos.common import soft_update
 from mqncqr.algos.mqn_cqr import Batch, MQNCQRConfig
-from mqncqr.losses import cql_gap
+from mqncqr.losses import conservative_term, cql_gap, quantile_huber_loss
+from mqncqr.risk import estimate_risk
 
 OBS_DIM, ACT_DIM, BATCH = 3, 2, 16
 TINY = dict(hidden=32, embed_dim=16, actor_hidden=32, n_quantiles=8, n_target_quantiles=8,
@@ -239,10 +241,10 @@ def test_bf16_matmuls_keep_one_update_close_to_fp32():
 
 
 def test_critic_read_in_blocks_of_the_batch_gives_the_same_update(monkeypatch):
-    """critic_batch_blocks (the prediction and the TD target read in blocks, recomputed in
-    the backward pass) against the whole batch at once: same losses, same step (to Adam's
-    sign-like first step, the parameters agree to a few learning rates only where a
-    gradient is ~0)."""
+    """critic_batch_blocks (the prediction's loss and the actor's risk with their gradients
+    block by block, the TD target read in blocks) against the whole batch at once: same
+    losses, same step (to Adam's sign-like first step, the parameters agree to a few learning
+    rates only where a gradient is ~0; the gradients themselves: the tests below)."""
     monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
     batch, key = _batch(7), jax.random.PRNGKey(8)
     state = _initial_state("mqn")
@@ -257,6 +259,164 @@ def test_critic_read_in_blocks_of_the_batch_gives_the_same_update(monkeypatch):
     lr = _config().critic_lr
     for a, b in zip(_leaves(s1.critic_params), _leaves(s4.critic_params), strict=True):
         np.testing.assert_allclose(b, a, atol=3 * lr)
+
+
+def _prediction_problem(config, seed=21):
+    rng = np.random.default_rng(seed)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    obs, act = f32(rng.standard_normal((BATCH, OBS_DIM))), f32(rng.uniform(-1, 1, (BATCH, ACT_DIM)))
+    pred = mqn_cqr.sample_fractions(config.fraction_scheme, jax.random.PRNGKey(seed), BATCH,
+                                    config.n_quantiles)
+    targ = mqn_cqr.sample_fractions(config.fraction_scheme, jax.random.PRNGKey(seed + 1), BATCH,
+                                    config.n_target_quantiles)
+    target = f32(rng.standard_normal((BATCH, config.n_target_quantiles)))
+    return obs, act, pred, targ, target
+
+
+@pytest.mark.parametrize("overrides", [dict(), RELEASED])
+def test_prediction_terms_in_blocks_equal_the_plain_loss(overrides, monkeypatch):
+    """`prediction_terms` (whole batch, and 4 blocks with the gradient computed block by
+    block) against the loss written out directly: sum_k quantile_huber_loss(Z_k) - w sum_k
+    mean(Z_k); the same value, qr, data terms and gradient of a nonlinear function of it."""
+    state = _initial_state("mqn")
+    monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
+    weight = jnp.asarray(0.7)
+
+    def reference(config, params):
+        obs, act, pred, targ, target = _prediction_problem(config)
+        z = config.critic_net.quantiles(params, obs, act, pred)  # [E, B, N]
+        qr = jnp.stack([quantile_huber_loss(z[e], pred.tau, target, targ.weights, config.kappa)
+                        for e in range(2)])
+        data = jnp.mean(z, axis=(1, 2))
+        return jnp.sum(qr) - weight * jnp.sum(data), qr, data
+
+    def terms(config, params):
+        obs, act, pred, targ, target = _prediction_problem(config)
+        return mqn_cqr.prediction_terms(config, config.critic_net, params, obs, act, pred,
+                                        target, targ.weights, weight)
+
+    def run(fn, config):
+        def f(params):
+            value, qr, data = fn(config, params)
+            return jnp.sin(value), (value, qr, data)
+        (_, aux), grads = jax.jit(jax.value_and_grad(f, has_aux=True))(state.critic_params)
+        return [np.asarray(x) for x in aux], _leaves(grads)
+
+    aux_ref, g_ref = run(reference, _config(**overrides))
+    for blocks in (1, 4):
+        config = _config(**overrides, critic_batch_blocks=blocks)
+        assert networks.block_count(BATCH, config.n_quantiles, blocks) == blocks
+        aux, g = run(terms, config)
+        for a, b in zip(aux_ref, aux, strict=True):
+            np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
+        for a, b in zip(g_ref, g, strict=True):
+            np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * max(1.0, np.abs(a).max()))
+
+
+@pytest.mark.parametrize("overrides", [dict(), dict(RELEASED, lagrange_threshold=-1.0),
+                                       dict(RELEASED, penalty="paper")])
+def test_critic_loss_equals_the_loss_written_out(overrides, monkeypatch):
+    """`critic_loss_of` (the prediction and the penalty read in blocks or not) against
+    sum_k quantile_huber_loss(Z_k) + conservative_term(cql_gap(...)) (or w sum_k mean Z_k of
+    the `paper` penalty) on the whole set, differentiated straight through: the same loss,
+    qr, gaps and critic gradient."""
+    state = _initial_state("mqn")
+    monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
+    whole = _config(**overrides, penalty_by_fraction=False)
+    obs, act, pred, targ, target = _prediction_problem(whole)
+    rng = np.random.default_rng(8)
+    ood_action = jnp.asarray(rng.uniform(-1, 1, (BATCH, 6, ACT_DIM)), jnp.float32)
+    ood_logq = jnp.asarray(rng.normal(size=(BATCH, 6)), jnp.float32)
+    fractions, index = mqn_cqr.penalty_fraction(whole, jax.random.PRNGKey(2), pred, (BATCH, 6))
+    batch = Batch(obs=obs, actions=act, rewards=None, next_obs=None, dones=None)
+    log_alpha_prime = jnp.asarray(0.4)
+
+    def reference(params):
+        z = whole.critic_net.quantiles(params, obs, act, pred)  # [E, B, N]
+        z_ood = mqn_cqr.penalty_values(whole, whole.critic_net, params, obs, ood_action,
+                                       fractions, index)  # [E, B, M]
+        qr = [quantile_huber_loss(z[e], pred.tau, target, targ.weights) for e in range(2)]
+        if whole.penalty == "cql":
+            gaps = jnp.stack([cql_gap(z_ood[e], ood_logq, z[e]) for e in range(2)])
+            penalty = conservative_term(gaps, log_alpha_prime, whole.min_z_weight,
+                                        whole.lagrange_threshold)
+        else:
+            gaps = jnp.mean(z_ood, axis=(1, 2))
+            penalty = whole.min_z_weight * jnp.sum(gaps)
+        return sum(qr) + penalty, (sum(qr) / 2, gaps)
+
+    def run(fn):
+        return jax.jit(jax.value_and_grad(fn, has_aux=True))(state.critic_params)
+
+    (loss_ref, (qr_ref, gaps_ref)), g_ref = run(reference)
+    for blocks in (1, 4):
+        config = _config(**overrides, critic_batch_blocks=blocks, penalty_batch_blocks=blocks)
+        (loss, (qr, gaps)), g = run(lambda p, config=config: mqn_cqr.critic_loss_of(
+            p, config, batch, pred, target, targ.weights,
+            (ood_action, ood_logq, fractions, index), log_alpha_prime))
+        np.testing.assert_allclose(loss, loss_ref, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(qr, qr_ref, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(gaps, gaps_ref, rtol=1e-5, atol=1e-5)
+        for a, b in zip(_leaves(g_ref), _leaves(g), strict=True):
+            np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
+
+
+@pytest.mark.parametrize("overrides", [dict(risk="wang:-0.75"), RELEASED])
+def test_actor_risk_sum_in_blocks_equals_estimate_risk(overrides, monkeypatch):
+    """`actor_risk_sum` (whole batch, and 4 blocks with its action gradient computed block by
+    block) against sum_s min_k estimate_risk(...): the same value and action gradient."""
+    state = _initial_state("mqn")
+    monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
+    rng = np.random.default_rng(4)
+    obs = jnp.asarray(rng.standard_normal((BATCH, OBS_DIM)), jnp.float32)
+    action = jnp.asarray(rng.uniform(-1, 1, (BATCH, ACT_DIM)), jnp.float32)
+    key = jax.random.PRNGKey(9)
+
+    def reference(config, action):
+        risk = mqn_cqr.RiskMeasure.parse(config.risk)
+        values = estimate_risk(config.critic_net, state.critic_params, obs, action, risk, key,
+                               config.n_risk_quantiles, config.fraction_scheme,
+                               config.released_cvar_clip)  # [E, B]
+        return jnp.sum(jnp.min(values, axis=0))
+
+    def blocked(config, action):
+        risk = mqn_cqr.RiskMeasure.parse(config.risk)
+        fractions, weights = mqn_cqr.risk_fractions(
+            config.critic_net, risk, key, BATCH, config.n_risk_quantiles,
+            config.fraction_scheme, config.released_cvar_clip)
+        return mqn_cqr.actor_risk_sum(config, config.critic_net, state.critic_params, obs,
+                                      action, fractions, weights)
+
+    def run(fn, config):
+        return jax.jit(jax.value_and_grad(lambda a: jnp.sin(fn(config, a))))(action)
+
+    v_ref, g_ref = run(reference, _config(**overrides))
+    for blocks in (1, 4):
+        v, g = run(blocked, _config(**overrides, critic_batch_blocks=blocks))
+        np.testing.assert_allclose(v, v_ref, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(g, g_ref, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("overrides", [dict(), dict(lagrange_threshold=-1.0),
+                                       dict(penalty="paper"), dict(penalty="none")])
+def test_gap_weight_in_loss_is_the_slope_of_the_conservative_term(overrides):
+    """The weight the blocked prediction gives the gaps' data term is d(penalty)/d(gap_k)."""
+    config = _config(**overrides)
+    log_alpha_prime, gaps = jnp.asarray(0.3), jnp.asarray([1.5, -2.0])
+    if config.penalty == "cql":
+        penalty = lambda g: conservative_term(g, log_alpha_prime, config.min_z_weight,  # noqa: E731
+                                              config.lagrange_threshold)
+    elif config.penalty == "paper":
+        penalty = lambda g: config.min_z_weight * jnp.sum(g)  # noqa: E731
+    else:
+        penalty = lambda g: 0.0 * jnp.sum(g)  # noqa: E731
+    slope = jax.grad(penalty)(gaps)
+    weight = float(mqn_cqr.gap_weight_in_loss(config, log_alpha_prime))
+    np.testing.assert_allclose(slope, [weight, weight], rtol=1e-6)
+    expected = {"cql": config.min_z_weight * (math.exp(0.3) if config.lagrange_threshold > 0
+                                              else 1.0),
+                "paper": config.min_z_weight, "none": 0.0}[config.penalty]
+    assert weight == pytest.approx(expected, rel=1e-6)
 
 
 @pytest.mark.parametrize("overrides", [dict(), RELEASED])

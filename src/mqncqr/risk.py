@@ -142,16 +142,28 @@ def full_set_weights(risk: RiskMeasure, fractions: Fractions, released_clip: boo
     return risk.cumulative_weight(right) - risk.cumulative_weight(left)
 
 
-def estimate_risk(critic, params, obs, act, risk: RiskMeasure, key, n: int, scheme: str = "iqn",
-                  released_clip: bool = False):
-    """rho_eta of Z(s, a) for every ensemble member. obs [B, S], act [B, A] -> [E, B]."""
-    batch = obs.shape[0]
+def risk_fractions(critic, risk: RiskMeasure, key, batch: int, n: int, scheme: str = "iqn",
+                   released_clip: bool = False):
+    """The fractions at which `risk_values` reads Z, and their weights. -> (Fractions [B, K],
+    weights [B, K])."""
     released_clip = released_clip and risk.kind == "cvar"  # a CVaR weight only
     needs_full_set = released_clip or (critic.kind == "mqn" and critic.gap_weight == "count")
     if needs_full_set:
         fractions = sample_fractions(scheme, key, batch, n)
-        weights = full_set_weights(risk, fractions, released_clip)
-    else:
-        fractions, weights = distorted_fractions(risk, scheme, key, batch, n)
+        return fractions, full_set_weights(risk, fractions, released_clip)
+    return distorted_fractions(risk, scheme, key, batch, n)
+
+
+def risk_values(critic, params, obs, act, fractions, weights):
+    """sum_k weights_k Z(s, a, tau_k) for every ensemble member. obs [B, S], act [B, A],
+    fractions and weights [B, K] (`risk_fractions`) -> [E, B]."""
     z = critic.quantiles(params, obs, act, fractions)  # [E, B, K]
     return jnp.sum(z * weights, axis=-1)  # [E, B]
+
+
+def estimate_risk(critic, params, obs, act, risk: RiskMeasure, key, n: int, scheme: str = "iqn",
+                  released_clip: bool = False):
+    """rho_eta of Z(s, a) for every ensemble member. obs [B, S], act [B, A] -> [E, B]."""
+    fractions, weights = risk_fractions(critic, risk, key, obs.shape[0], n, scheme,
+                                        released_clip)
+    return risk_values(critic, params, obs, act, fractions, weights)

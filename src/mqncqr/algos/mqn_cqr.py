@@ -22,6 +22,7 @@ from mqncqr.algos.common import (
     target_entropy_of,
     temperature_step,
 )
+from mqncqr.blocks import block_sum
 from mqncqr.data.dataset import Batch
 from mqncqr.diagnostics import crossing_ratio, tail_means
 from mqncqr.fractions import SCHEMES, Fractions, fixed_fractions, sample_fractions
@@ -42,7 +43,7 @@ from mqncqr.networks import (
     block_count,
     tanh_gaussian_sample,
 )
-from mqncqr.risk import RiskMeasure, estimate_risk
+from mqncqr.risk import RiskMeasure, risk_fractions, risk_values
 from mqncqr.validation import check_fields
 
 PENALTIES = ("cql", "paper", "none")
@@ -130,12 +131,13 @@ class MQNCQRConfig:
     penalty_batch_blocks: int = 8
     """Most blocks of the batch for `penalty_by_fraction` (see `networks.block_count`): small
     blocks keep one fraction's activations in cache."""
-    critic_batch_blocks: int = 1
-    """Most blocks of the batch for the critic's prediction and TD-target passes (1: off):
-    each block's activations stay in cache and, under differentiation, its forward is
-    recomputed in the backward pass instead of stored. Same math, half the memory; on a
-    2-core CPU a paired A/B put 8 blocks within -6% to +3% of none on the bench cases
-    (docs/performance.md), so it is off by default."""
+    critic_batch_blocks: int = 8
+    """Most blocks of the batch (see `networks.block_count`) for the critic's passes over the
+    dataset actions and the actor's risk (1: the whole batch at once). The prediction's loss
+    and the actor's risk are sums over states: each block's value and gradient are computed
+    together while its activations are in cache (`blocks.block_sum`); the TD target is read
+    in blocks. The same numbers as the whole batch (tests/test_mqn_cqr_update.py), 3-7%
+    faster in paired A/Bs on this 2-core CPU (docs/performance.md)."""
     penalty_chunks: int = 1
     """Evaluate the penalty's sampled actions in this many chunks, recomputed in the backward
     pass (must divide 3 x num_penalty_actions for `cql`): same math, far less memory."""
@@ -288,25 +290,141 @@ def penalty_gaps(config: MQNCQRConfig, critic: Critic, params, obs, ood_action, 
     `cql`: E_s[logsumexp_m (Z_k(s, a_m, tau_c) - log q(a_m))] - E[mean_i Z(s, a, tau_i)] of
     the dataset actions (`cql_gap`); `paper` (eq. 15): the mean of Z_k(s, a, tau_c) over the
     sampled actions. obs [B, S], ood_action [B, M, A], ood_logq [B, M], z_data [E, B, N].
-    With `penalty_by_fraction` on an MQN, the sampled actions' term is read by
+    """
+    data_term = jnp.mean(z_data, axis=(1, 2)) if config.penalty == "cql" else 0.0  # [E]
+    return penalty_ood_terms(config, critic, params, obs, ood_action, ood_logq, fractions,
+                             index) - data_term
+
+
+def penalty_ood_terms(config: MQNCQRConfig, critic: Critic, params, obs, ood_action, ood_logq,
+                      fractions: Fractions, index):
+    """The sampled actions' term of each critic's gap (`penalty_gaps` without its data term).
+
+    `cql`: E_s[logsumexp_m (Z_k(s, a_m, tau_c) - log q(a_m))]; `paper`: the mean of
+    Z_k(s, a, tau_c). -> [E]. With `penalty_by_fraction` on an MQN it is read by
     :meth:`Critic.read_index_reduced`, which computes its gradient with it, block by block
     (the same numbers as `penalty_values`, tests/test_mqn_cqr_update.py).
     """
     batch, m = ood_action.shape[:2]
     if config.penalty == "cql":
         per_state = cql_ood_logsumexp  # (z [..., M], log q [..., M]) -> [...]
-        data_term = jnp.mean(z_data, axis=(1, 2))  # [E]
     else:
         per_state = lambda z, log_q: jnp.mean(z, axis=-1)  # noqa: E731
-        data_term = 0.0
     if by_fraction := _by_fraction_reading(config, critic, fractions, index, batch, m):
         tau, index, blocks = by_fraction
         total = critic.read_index_reduced(
             params, obs, ood_action, tau, index,
             lambda z, log_q: jnp.sum(per_state(z, log_q)), ood_logq, blocks)  # [E]
-        return total / batch - data_term
+        return total / batch
     z_ood = penalty_values(config, critic, params, obs, ood_action, fractions, index)
-    return jnp.mean(per_state(z_ood, ood_logq), axis=1) - data_term  # [E, B, M] -> [E]
+    return jnp.mean(per_state(z_ood, ood_logq), axis=1)  # [E, B, M] -> [E]
+
+
+def gap_weight_in_loss(config: MQNCQRConfig, log_alpha_prime):
+    """d(critic loss) / d(gap_k), the same for every k: the conservative term is linear in
+    the gaps (`conservative_term`), w alpha' with the Lagrange multiplier, w without it."""
+    if config.penalty == "none":
+        return jnp.asarray(0.0)
+    if config.penalty == "cql" and config.lagrange_threshold > 0:
+        return config.min_z_weight * jax.lax.stop_gradient(lagrange_alpha(log_alpha_prime))
+    return jnp.asarray(config.min_z_weight)
+
+
+def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pred: Fractions,
+                     target, target_weights, data_weight):
+    """The critic loss's terms that read Z at the dataset actions, and their gradient.
+
+    Returns (sum_k qr_k - data_weight * sum_k data_k, qr [E], data [E]): qr_k the quantile
+    Huber loss of critic k (eq. 18-20), data_k the mean of its Z(s, a, tau_i), the `cql`
+    gap's second term. The first is the one to differentiate (qr and data are values only
+    when the batch is read in blocks). obs [B, S], act [B, A], pred [B, N], target and
+    target_weights [B, N'] (constants), data_weight: `gap_weight_in_loss` (0 unless `cql`).
+
+    With `critic_batch_blocks` > 1, it is a sum over blocks of states computed with its
+    gradient block by block (`blocks.block_sum`), each block's activations back-propagated
+    while in cache: the same numbers as the whole batch (tests/test_mqn_cqr_update.py).
+    """
+    batch, n = pred.tau.shape[-2:]
+    blocks = block_count(batch, n, config.critic_batch_blocks)
+
+    def terms(params, _, data, data_weight):  # b states -> their share of the sums
+        o, a, tau, widths, y, y_weights = data
+        z = critic.quantiles(params, o, a, Fractions(tau, widths, pred.full))  # [E, b, N]
+        share = o.shape[0] / batch
+        qr = share * jax.vmap(lambda zk: quantile_huber_loss(
+            zk, tau, y, y_weights, config.kappa))(z)  # [E]
+        data_term = jnp.sum(z, axis=(1, 2)) / (batch * n)  # [E]
+        return jnp.sum(qr) - data_weight * jnp.sum(data_term), (qr, data_term)
+
+    data = (obs, act, jnp.broadcast_to(pred.tau, (batch, n)),
+            jnp.broadcast_to(pred.widths, (batch, n)), target,
+            jnp.broadcast_to(target_weights, target.shape))
+    if blocks == 1:
+        value, (qr, data_term) = terms(params, (), data, data_weight)
+    else:
+        value, (qr, data_term) = block_sum(terms, blocks, params, (), data, data_weight)
+    return value, qr, data_term
+
+
+def actor_risk_sum(config: MQNCQRConfig, critic: Critic, critic_params, obs, action,
+                   fractions: Fractions, weights):
+    """sum over states of min_k rho(Z_k(s, a)) (the actor's objective, eq. 21), differentiable
+    in the actions. obs [B, S], action [B, A], fractions and weights [B, K] (`risk_fractions`).
+
+    With `critic_batch_blocks` > 1 its gradient in the actions is computed with it, one block
+    of states at a time (`blocks.block_sum`); the same numbers as the whole batch.
+    """
+    batch, k = fractions.tau.shape[-2:]
+
+    def risk_sum(_, action, data, critic_params):  # b states -> their sum
+        o, tau, widths, w = data
+        values = risk_values(critic, critic_params, o, action,
+                             Fractions(tau, widths, fractions.full), w)  # [E, b]
+        return jnp.sum(jnp.min(values, axis=0)), ()
+
+    data = (obs,) + tuple(jnp.broadcast_to(x, (batch, k))
+                          for x in (fractions.tau, fractions.widths, weights))
+    blocks = block_count(batch, k, config.critic_batch_blocks)
+    if blocks == 1:
+        return risk_sum((), action, data, critic_params)[0]
+    return block_sum(risk_sum, blocks, (), action, data, critic_params)[0]
+
+
+def critic_loss_of(critic_params, config: MQNCQRConfig, batch: Batch, pred: Fractions, target,
+                   target_weights, ood: tuple, log_alpha_prime):
+    """The critic loss sum_k qr_k + penalty (eq. 18-20 and SPEC 2.4) -> (loss, (mean qr,
+    gaps [E])). target and target_weights [B, N'] (constants); ood: the penalty's (actions
+    [B, M, A], log q [B, M], fractions, index).
+
+    The conservative term is linear in the gaps with the same weight on each
+    (`gap_weight_in_loss`), so the `cql` gap's data term, whose Z values are the
+    prediction's, is differentiated inside `prediction_terms` (block by block with
+    `critic_batch_blocks` > 1) and enters the gaps here as a value only.
+    """
+    critic = config.critic_net
+    ood_action, ood_logq, ood_fractions, ood_index = ood
+    data_weight = gap_weight_in_loss(config, log_alpha_prime)
+    if config.penalty != "cql":
+        data_weight = jnp.zeros_like(data_weight)
+    with jax.named_scope("prediction"):
+        prediction, qr, data_term = prediction_terms(
+            config, critic, critic_params, batch.obs, batch.actions, pred, target,
+            target_weights, data_weight)  # sum_k qr_k - data_weight sum_k data_k, [E], [E]
+    gaps = jnp.zeros(qr.shape[0])
+    penalty = jnp.asarray(0.0)
+    if config.penalty != "none":
+        with jax.named_scope("penalty"):
+            gaps = penalty_ood_terms(config, critic, critic_params, batch.obs, ood_action,
+                                     ood_logq, ood_fractions, ood_index)  # [E]
+        if config.penalty == "cql":
+            gaps = gaps - jax.lax.stop_gradient(data_term)  # its gradient: in `prediction`
+            penalty = conservative_term(gaps, log_alpha_prime, config.min_z_weight,
+                                        config.lagrange_threshold)
+        else:  # eq. 15: push Z of policy actions down
+            penalty = config.min_z_weight * jnp.sum(gaps)
+    # = sum_k qr_k + penalty: `prediction` took data_weight sum_k data_k off the value
+    loss = prediction + data_weight * jnp.sum(jax.lax.stop_gradient(data_term)) + penalty
+    return loss, (jnp.mean(qr), gaps)
 
 
 def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
@@ -350,27 +468,10 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
         ood_logq = jnp.zeros(ood_action.shape[:2])
     ood_fractions, ood_index = penalty_fraction(config, keys[6], pred, ood_action.shape[:2])
 
-    def critic_loss_fn(critic_params):
-        with jax.named_scope("prediction"):
-            z = in_blocks.quantiles(critic_params, batch.obs, batch.actions, pred)  # [E, B, N]
-        qr = jax.vmap(lambda zk: quantile_huber_loss(
-            zk, pred.tau, target, targ.weights, config.kappa))(z)  # [E]
-        gaps = jnp.zeros(z.shape[0])
-        penalty = jnp.asarray(0.0)
-        if config.penalty != "none":
-            with jax.named_scope("penalty"):
-                gaps = penalty_gaps(config, critic, critic_params, batch.obs, ood_action,
-                                    ood_logq, ood_fractions, ood_index, z)  # [E]
-            if config.penalty == "cql":
-                penalty = conservative_term(gaps, state.log_alpha_prime, config.min_z_weight,
-                                            config.lagrange_threshold)
-            else:  # eq. 15: push Z of policy actions down
-                penalty = config.min_z_weight * jnp.sum(gaps)
-        loss = jnp.sum(qr) + penalty
-        return loss, (jnp.mean(qr), gaps)
-
-    (critic_loss, (qr_loss, gaps)), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(
-        state.critic_params)
+    ood = (ood_action, ood_logq, ood_fractions, ood_index)
+    (critic_loss, (qr_loss, gaps)), grads = jax.value_and_grad(critic_loss_of, has_aux=True)(
+        state.critic_params, config, batch, pred, target, targ.weights, ood,
+        state.log_alpha_prime)
     updates, critic_opt = critic_tx.update(grads, state.critic_opt, state.critic_params)
     critic_params = optax.apply_updates(state.critic_params, updates)
 
@@ -383,14 +484,16 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
         log_alpha_prime = optax.apply_updates(log_alpha_prime, lag_update)
 
     # ---- actor (eq. 21): maximise the risk of Z minus the entropy cost ----
+    risk_at, risk_weights = risk_fractions(critic, risk, keys[8], batch_size,
+                                           config.n_risk_quantiles, config.fraction_scheme,
+                                           config.released_cvar_clip)  # [B, K], [B, K]
+
     def actor_loss_fn(actor_params):
         action, logp = tanh_gaussian_sample(keys[7], *actor.apply(actor_params, batch.obs))
         with jax.named_scope("actor_risk"):
-            value = estimate_risk(critic, critic_params, batch.obs, action, risk, keys[8],
-                                  config.n_risk_quantiles, config.fraction_scheme,
-                                  config.released_cvar_clip)  # [E, B]
-        value = jnp.min(value, axis=0)  # [B]
-        return jnp.mean(alpha * logp - value), (logp, jnp.mean(value))
+            value = actor_risk_sum(config, critic, critic_params, batch.obs, action, risk_at,
+                                   risk_weights) / batch_size  # mean_s min_k rho(Z_k(s, a))
+        return jnp.mean(alpha * logp) - value, (logp, value)
 
     (actor_loss, (logp, risk_value)), actor_grads = jax.value_and_grad(
         actor_loss_fn, has_aux=True)(state.actor_params)

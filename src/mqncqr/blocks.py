@@ -1,0 +1,84 @@
+"""A loss that is a sum over states, computed with its gradient one block of states at a time.
+
+Autodiff of a whole-batch pass keeps every activation of the batch for the backward pass;
+on a CPU those are tens of MB, past the cache, and the backward pass reads them back from
+memory. When the loss is a sum over states (a quantile loss, an actor's risk), each block's
+value and gradient can be computed together while its activations are in cache, and only
+the summed gradient is kept. :func:`block_sum` does that under a custom VJP: its backward
+pass scales the stored gradient by the incoming cotangent. (The penalty's gap does the same
+inside its by-fraction loop: `networks.Critic.read_index_reduced`.)
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+
+def _split(blocks: int, tree):
+    """Leading batch axis [B, ...] -> [blocks, B / blocks, ...], leaf by leaf."""
+    return jax.tree.map(lambda x: x.reshape((blocks, x.shape[0] // blocks) + x.shape[1:]), tree)
+
+
+def _merge(tree):
+    """[blocks, b, ...] -> [blocks * b, ...], leaf by leaf."""
+    return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), tree)
+
+
+def _sum_blocks(tree):
+    return jax.tree.map(lambda x: jnp.sum(x, axis=0), tree)
+
+
+def block_sum(fn, blocks: int, params, inputs, data, shared=()):
+    """sum over blocks of fn(params, inputs_b, data_b, shared) = (value, aux), and its gradient.
+
+    fn(params, inputs of b states, data of those states, shared) -> (a scalar value that adds
+    up over states, aux: a pytree of arrays that add up over states too, for logs). `inputs`
+    and `data` are pytrees of arrays with a leading batch axis B (divisible by `blocks`);
+    `params` and `inputs` are differentiated, `data` and `shared` (arrays every block reads
+    whole) are not, and neither is aux. Returns (value, aux), the same numbers as one call of
+    fn on the whole batch when fn is a sum over its states (tests/test_blocks.py).
+
+    Under differentiation the value's gradient is computed with it, block after block (a
+    `lax.scan`): parameter gradients are summed, input gradients are stacked back to [B, ...].
+    """
+    return _block_sum(fn, blocks, params, inputs, data, shared)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _block_sum(fn, blocks, params, inputs, data, shared):
+    value, aux = jax.lax.map(lambda xs: fn(params, xs[0], xs[1], shared),
+                             _split(blocks, (inputs, data)))
+    return jnp.sum(value), jax.lax.stop_gradient(_sum_blocks(aux))
+
+
+def _block_sum_fwd(fn, blocks, params, inputs, data, shared):
+    value_and_grad = jax.value_and_grad(fn, argnums=(0, 1), has_aux=True)
+
+    def block(carry, xs):
+        value, aux, d_params = carry
+        (v, a), (g_params, g_inputs) = value_and_grad(params, xs[0], xs[1], shared)
+        carry = (value + v, jax.tree.map(jnp.add, aux, a),
+                 jax.tree.map(jnp.add, d_params, g_params))
+        return carry, g_inputs
+
+    xs = _split(blocks, (inputs, data))
+    first = jax.tree.map(lambda x: x[0], xs)
+    aux_shape = jax.eval_shape(lambda p, x: fn(p, x[0], x[1], shared)[1], params, first)
+    zeros = (jnp.zeros((), jnp.result_type(float)),
+             jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), aux_shape),
+             jax.tree.map(jnp.zeros_like, params))
+    (value, aux, d_params), d_inputs = jax.lax.scan(block, zeros, xs)
+    return (value, jax.lax.stop_gradient(aux)), (d_params, _merge(d_inputs))
+
+
+def _block_sum_bwd(fn, blocks, grads, cotangents):
+    del fn, blocks
+    d_value = cotangents[0]  # aux carries no gradient
+    d_params, d_inputs = jax.tree.map(lambda g: g * d_value, grads)
+    return d_params, d_inputs, None, None
+
+
+_block_sum.defvjp(_block_sum_fwd, _block_sum_bwd)
