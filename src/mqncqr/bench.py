@@ -62,9 +62,8 @@ CASES = {
                              scan_steps=8),
     # the documented faster configuration (SPEC 7's mqn-cqr-cql-fast): the project's default
     # MQN (median, width, softplus), whose penalty reads its single tau_c through a small grid
-    # of 8 cells instead of the full sorted set of 32 fractions, and the prediction and TD
-    # target read in 8 blocks of the batch (the same math in half the memory; +3% in a paired
-    # A/B, docs/performance.md)
+    # of 8 cells instead of the full sorted set of 32 fractions (its 8 critic blocks of the
+    # batch are the default since session 10, kept explicit so the case stays the same)
     "mqn-cqr-cql-fast": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8)),
                              scan_steps=8),
     "mqn-cqr-paper": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items())),
@@ -238,8 +237,8 @@ def bench_case(name: str, case: Case, scan_steps: int | None = None, repeats: in
     # a lax.map / scan / while body is counted once by the cost analysis, so chunked and
     # by-fraction penalties are counted on the equivalent full-set program (the chunks'
     # recomputation is not counted; the by-fraction loop's difference is added below)
-    # (so are the critic's blocks of the batch, counted as the whole batch at once: the
-    # prediction's forward recomputed in its backward pass is not counted either)
+    # (so are the critic's blocks of the batch, counted as the whole batch at once: the same
+    # work, since each block's gradient is computed with its value, nothing recomputed)
     flops_config = config
     if hasattr(config, "penalty_by_fraction"):
         flops_config = dataclasses.replace(config, penalty_chunks=1, penalty_by_fraction=False,

@@ -136,8 +136,8 @@ class MQNCQRConfig:
     dataset actions and the actor's risk (1: the whole batch at once). The prediction's loss
     and the actor's risk are sums over states: each block's value and gradient are computed
     together while its activations are in cache (`blocks.block_sum`); the TD target is read
-    in blocks. The same numbers as the whole batch (tests/test_mqn_cqr_update.py), 3-7%
-    faster in paired A/Bs on this 2-core CPU (docs/performance.md)."""
+    in blocks. The same numbers as the whole batch (tests/test_mqn_cqr_update.py), 0-7%
+    faster in paired A/Bs on this 2-core CPU and 2-4x smaller (docs/performance.md)."""
     penalty_chunks: int = 1
     """Evaluate the penalty's sampled actions in this many chunks, recomputed in the backward
     pass (must divide 3 x num_penalty_actions for `cql`): same math, far less memory."""
