@@ -9,7 +9,10 @@ warm-up. The sum of the parts is compared with the whole fused update.
 The by-fraction penalty (the default) is a loop whose length depends on the drawn index k,
 so it is timed at three indices, next to the whole-set penalty it replaces. XLA counts a
 loop body once: its GFLOP are those of the whole-set penalty plus the loop's difference at
-that index (`bench.by_fraction_flops` with V = k + 1).
+that index (`bench.by_fraction_flops` with V = k + 1). The prediction and the actor's risk
+are profiled on the whole batch at once, where XLA's count is the work done; the update
+computes them block by block (`critic_batch_blocks`), which `scripts/trace_update.py`
+measures in the update's own program.
 
     python scripts/profile_update.py --case mqn-cqr-cql --json docs/results/profile_mqn_cqr_cql.json
 """

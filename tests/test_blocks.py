@@ -55,12 +55,30 @@ def test_block_sum_equals_the_whole_batch_with_its_gradients(seed, per_block, bl
 
 
 def test_block_sum_under_a_vmap_equals_each_lane_alone():
-    """A vmap over parameter sets (the seeds of a vmapped run) gives each lane's own result."""
-    params, x, d, scale = _problem(5, 12)
-    params = jax.tree.map(lambda p: jnp.asarray(np.stack([p, p + 0.5])), params)
-    grad = jax.grad(lambda p: block_sum(_per_state, 3, p, x, d, scale)[0] ** 2)
-    lanes = jax.jit(jax.vmap(grad))(params)
+    """A vmap over parameter sets, inputs and data (the seeds of a vmapped run) gives each
+    lane's own value and gradients."""
+    lanes = [_problem(seed, 12) for seed in (5, 6)]
+    params, x, d = (jax.tree.map(lambda *leaves: jnp.stack(leaves), *[lane[i] for lane in lanes])
+                    for i in range(3))
+    grad = jax.value_and_grad(
+        lambda p, x, d: block_sum(_per_state, 3, p, x, d, 0.7)[0] ** 2, argnums=(0, 1))
+    batched = jax.jit(jax.vmap(grad))(params, x, d)
     for lane in range(2):
-        alone = jax.jit(grad)(jax.tree.map(lambda p, lane=lane: p[lane], params))
-        for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(lanes), strict=True):
-            np.testing.assert_allclose(b[lane], a, rtol=1e-5, atol=1e-6)
+        alone = jax.jit(grad)(*lanes[lane][:3])
+        for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(batched), strict=True):
+            np.testing.assert_allclose(b[lane], a, rtol=1e-5, atol=1e-5)
+
+
+def test_data_shared_and_aux_carry_no_gradient_with_or_without_blocks():
+    """Only params and inputs are differentiated, in one block as in several."""
+    params, x, d, _ = _problem(7, 6)
+
+    def through(blocks):
+        def f(d, scale):
+            value, aux = block_sum(_per_state, blocks, params, x, d, scale)
+            return value + jnp.sum(aux["y_sum"])
+        return jax.grad(f, argnums=(0, 1))(d, jnp.asarray(0.7))
+
+    for blocks in (1, 3):
+        g_data, g_scale = through(blocks)
+        assert not np.any(np.asarray(g_data)) and float(g_scale) == 0.0, blocks

@@ -252,7 +252,9 @@ def test_critic_read_in_blocks_of_the_batch_gives_the_same_update(monkeypatch):
                                                                  critic_batch_blocks=b)))
                .lower(state, batch, key) for b in (1, 4)]
     hlo = [u.as_text(debug_info=True) for u in updates]
-    assert "checkpoint" in hlo[1] and "checkpoint" not in hlo[0]  # the blocks did run
+    assert "checkpoint" in hlo[1] and "checkpoint" not in hlo[0]  # the TD target's blocks
+    for scope in ("prediction", "actor_risk"):  # block_sum's scan over the blocks of states
+        assert f"jvp({scope})/while" in hlo[1] and f"jvp({scope})/while" not in hlo[0], scope
     (s1, m1), (s4, m4) = [u.compile()(state, batch, key) for u in updates]
     for name in ("critic_loss", "qr_loss", "cql_gap", "actor_loss", "target_mean"):
         assert float(m4[name]) == pytest.approx(float(m1[name]), rel=1e-5, abs=1e-5), name
@@ -313,14 +315,16 @@ def test_prediction_terms_in_blocks_equal_the_plain_loss(overrides, monkeypatch)
             np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * max(1.0, np.abs(a).max()))
 
 
-@pytest.mark.parametrize("overrides", [dict(), dict(RELEASED, lagrange_threshold=-1.0),
-                                       dict(RELEASED, penalty="paper")])
+@pytest.mark.parametrize("overrides", [
+    dict(), dict(RELEASED, lagrange_threshold=-1.0), dict(RELEASED, penalty="paper"),
+    dict(n_target_quantiles=12, fraction_scheme="fixed", penalty="none"),
+    dict(critic="iqn", n_target_quantiles=12)])
 def test_critic_loss_equals_the_loss_written_out(overrides, monkeypatch):
     """`critic_loss_of` (the prediction and the penalty read in blocks or not) against
     sum_k quantile_huber_loss(Z_k) + conservative_term(cql_gap(...)) (or w sum_k mean Z_k of
     the `paper` penalty) on the whole set, differentiated straight through: the same loss,
     qr, gaps and critic gradient."""
-    state = _initial_state("mqn")
+    state = _initial_state(overrides.get("critic", "mqn"))
     monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
     whole = _config(**overrides, penalty_by_fraction=False)
     obs, act, pred, targ, target = _prediction_problem(whole)
@@ -340,6 +344,8 @@ def test_critic_loss_equals_the_loss_written_out(overrides, monkeypatch):
             gaps = jnp.stack([cql_gap(z_ood[e], ood_logq, z[e]) for e in range(2)])
             penalty = conservative_term(gaps, log_alpha_prime, whole.min_z_weight,
                                         whole.lagrange_threshold)
+        elif whole.penalty == "none":
+            gaps, penalty = jnp.zeros(2), 0.0
         else:
             gaps = jnp.mean(z_ood, axis=(1, 2))
             penalty = whole.min_z_weight * jnp.sum(gaps)
@@ -397,26 +403,28 @@ def test_actor_risk_sum_in_blocks_equals_estimate_risk(overrides, monkeypatch):
         np.testing.assert_allclose(g, g_ref, rtol=1e-4, atol=1e-6)
 
 
-@pytest.mark.parametrize("overrides", [dict(), dict(lagrange_threshold=-1.0),
-                                       dict(penalty="paper"), dict(penalty="none")])
-def test_gap_weight_in_loss_is_the_slope_of_the_conservative_term(overrides):
-    """The weight the blocked prediction gives the gaps' data term is d(penalty)/d(gap_k)."""
+@pytest.mark.parametrize("overrides,log_alpha_prime", [
+    (dict(), 0.3), (dict(), 20.0), (dict(lagrange_threshold=-1.0), 0.3),
+    (dict(penalty="paper"), 0.3), (dict(penalty="none"), 0.3)])
+def test_gap_weight_in_loss_is_the_slope_of_the_conservative_term(overrides, log_alpha_prime):
+    """`critic_loss_of` differentiates the cql gaps' data term with this weight: the
+    conservative term must be linear in each gap with that slope (finite differences at
+    random gaps), w alpha' (alpha' clipped at 1e6) or w; 0 where the gaps have no data term."""
     config = _config(**overrides)
-    log_alpha_prime, gaps = jnp.asarray(0.3), jnp.asarray([1.5, -2.0])
-    if config.penalty == "cql":
-        penalty = lambda g: conservative_term(g, log_alpha_prime, config.min_z_weight,  # noqa: E731
-                                              config.lagrange_threshold)
-    elif config.penalty == "paper":
-        penalty = lambda g: config.min_z_weight * jnp.sum(g)  # noqa: E731
-    else:
-        penalty = lambda g: 0.0 * jnp.sum(g)  # noqa: E731
-    slope = jax.grad(penalty)(gaps)
-    weight = float(mqn_cqr.gap_weight_in_loss(config, log_alpha_prime))
-    np.testing.assert_allclose(slope, [weight, weight], rtol=1e-6)
-    expected = {"cql": config.min_z_weight * (math.exp(0.3) if config.lagrange_threshold > 0
-                                              else 1.0),
-                "paper": config.min_z_weight, "none": 0.0}[config.penalty]
-    assert weight == pytest.approx(expected, rel=1e-6)
+    weight = float(mqn_cqr.gap_weight_in_loss(config, jnp.asarray(log_alpha_prime)))
+    if config.penalty != "cql":
+        assert weight == 0.0
+        return
+    alpha_prime = min(math.exp(log_alpha_prime), 1e6) if config.lagrange_threshold > 0 else 1.0
+    assert weight == pytest.approx(config.min_z_weight * alpha_prime, rel=1e-6)
+    rng = np.random.default_rng(int(log_alpha_prime * 10))
+    term = lambda g: float(conservative_term(  # noqa: E731
+        jnp.asarray(g, jnp.float32), jnp.asarray(log_alpha_prime), config.min_z_weight,
+        config.lagrange_threshold))
+    for _ in range(3):
+        gaps, step = rng.normal(size=2), rng.normal(size=2)
+        change = term(gaps + step) - term(gaps)
+        assert change == pytest.approx(weight * step.sum(), rel=1e-4)
 
 
 @pytest.mark.parametrize("overrides", [dict(), RELEASED])

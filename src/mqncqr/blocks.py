@@ -37,13 +37,20 @@ def block_sum(fn, blocks: int, params, inputs, data, shared=()):
     fn(params, inputs of b states, data of those states, shared) -> (a scalar value that adds
     up over states, aux: a pytree of arrays that add up over states too, for logs). `inputs`
     and `data` are pytrees of arrays with a leading batch axis B (divisible by `blocks`);
-    `params` and `inputs` are differentiated, `data` and `shared` (arrays every block reads
-    whole) are not, and neither is aux. Returns (value, aux), the same numbers as one call of
-    fn on the whole batch when fn is a sum over its states (tests/test_blocks.py).
+    `shared` holds arrays every block reads whole. Only `params` and `inputs` are
+    differentiated: `data`, `shared` and aux carry no gradient, whatever they hold. fn must
+    not close over traced arrays (pass them in `shared`). Returns (value, aux), the same
+    numbers as one call of fn on the whole batch when fn is a sum over its states
+    (tests/test_blocks.py).
 
-    Under differentiation the value's gradient is computed with it, block after block (a
-    `lax.scan`): parameter gradients are summed, input gradients are stacked back to [B, ...].
+    With `blocks` > 1 and under reverse-mode differentiation (grad, vjp; not jvp), the value's
+    gradient is computed with it, block after block (a `lax.scan`): parameter gradients are
+    summed, input gradients are stacked back to [B, ...]. With 1 block it is fn itself.
     """
+    data, shared = jax.lax.stop_gradient((data, shared))
+    if blocks == 1:
+        value, aux = fn(params, inputs, data, shared)
+        return value, jax.lax.stop_gradient(aux)
     return _block_sum(fn, blocks, params, inputs, data, shared)
 
 

@@ -321,13 +321,14 @@ def penalty_ood_terms(config: MQNCQRConfig, critic: Critic, params, obs, ood_act
 
 
 def gap_weight_in_loss(config: MQNCQRConfig, log_alpha_prime):
-    """d(critic loss) / d(gap_k), the same for every k: the conservative term is linear in
-    the gaps (`conservative_term`), w alpha' with the Lagrange multiplier, w without it."""
-    if config.penalty == "none":
+    """d(critic loss) / d(gap_k) of the `cql` penalty, the same for every k: its conservative
+    term is linear in the gaps (w alpha' with the Lagrange multiplier, w without it). Taken
+    from `conservative_term` itself; 0 for the other penalties, whose gaps have no data term."""
+    if config.penalty != "cql":
         return jnp.asarray(0.0)
-    if config.penalty == "cql" and config.lagrange_threshold > 0:
-        return config.min_z_weight * jax.lax.stop_gradient(lagrange_alpha(log_alpha_prime))
-    return jnp.asarray(config.min_z_weight)
+    slope = jax.grad(lambda gaps: conservative_term(gaps, log_alpha_prime, config.min_z_weight,
+                                                    config.lagrange_threshold))
+    return jax.lax.stop_gradient(slope(jnp.zeros(1))[0])
 
 
 def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pred: Fractions,
@@ -336,15 +337,15 @@ def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pre
 
     Returns (sum_k qr_k - data_weight * sum_k data_k, qr [E], data [E]): qr_k the quantile
     Huber loss of critic k (eq. 18-20), data_k the mean of its Z(s, a, tau_i), the `cql`
-    gap's second term. The first is the one to differentiate (qr and data are values only
-    when the batch is read in blocks). obs [B, S], act [B, A], pred [B, N], target and
-    target_weights [B, N'] (constants), data_weight: `gap_weight_in_loss` (0 unless `cql`).
+    gap's second term. The first is the one to differentiate (qr and data are values only).
+    obs [B, S], act [B, A], pred [B, N], target and target_weights [B, N'] (constants),
+    data_weight: `gap_weight_in_loss` (0 unless `cql`).
 
     With `critic_batch_blocks` > 1, it is a sum over blocks of states computed with its
     gradient block by block (`blocks.block_sum`), each block's activations back-propagated
     while in cache: the same numbers as the whole batch (tests/test_mqn_cqr_update.py).
     """
-    batch, n = pred.tau.shape[-2:]
+    batch, n = obs.shape[0], pred.tau.shape[-1]
     blocks = block_count(batch, n, config.critic_batch_blocks)
 
     def terms(params, _, data, data_weight):  # b states -> their share of the sums
@@ -359,10 +360,7 @@ def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pre
     data = (obs, act, jnp.broadcast_to(pred.tau, (batch, n)),
             jnp.broadcast_to(pred.widths, (batch, n)), target,
             jnp.broadcast_to(target_weights, target.shape))
-    if blocks == 1:
-        value, (qr, data_term) = terms(params, (), data, data_weight)
-    else:
-        value, (qr, data_term) = block_sum(terms, blocks, params, (), data, data_weight)
+    value, (qr, data_term) = block_sum(terms, blocks, params, (), data, data_weight)
     return value, qr, data_term
 
 
@@ -374,7 +372,7 @@ def actor_risk_sum(config: MQNCQRConfig, critic: Critic, critic_params, obs, act
     With `critic_batch_blocks` > 1 its gradient in the actions is computed with it, one block
     of states at a time (`blocks.block_sum`); the same numbers as the whole batch.
     """
-    batch, k = fractions.tau.shape[-2:]
+    batch, k = obs.shape[0], fractions.tau.shape[-1]
 
     def risk_sum(_, action, data, critic_params):  # b states -> their sum
         o, tau, widths, w = data
@@ -385,8 +383,6 @@ def actor_risk_sum(config: MQNCQRConfig, critic: Critic, critic_params, obs, act
     data = (obs,) + tuple(jnp.broadcast_to(x, (batch, k))
                           for x in (fractions.tau, fractions.widths, weights))
     blocks = block_count(batch, k, config.critic_batch_blocks)
-    if blocks == 1:
-        return risk_sum((), action, data, critic_params)[0]
     return block_sum(risk_sum, blocks, (), action, data, critic_params)[0]
 
 
@@ -403,9 +399,7 @@ def critic_loss_of(critic_params, config: MQNCQRConfig, batch: Batch, pred: Frac
     """
     critic = config.critic_net
     ood_action, ood_logq, ood_fractions, ood_index = ood
-    data_weight = gap_weight_in_loss(config, log_alpha_prime)
-    if config.penalty != "cql":
-        data_weight = jnp.zeros_like(data_weight)
+    data_weight = gap_weight_in_loss(config, log_alpha_prime)  # 0 unless `cql`
     with jax.named_scope("prediction"):
         prediction, qr, data_term = prediction_terms(
             config, critic, critic_params, batch.obs, batch.actions, pred, target,
@@ -422,8 +416,8 @@ def critic_loss_of(critic_params, config: MQNCQRConfig, batch: Batch, pred: Frac
                                         config.lagrange_threshold)
         else:  # eq. 15: push Z of policy actions down
             penalty = config.min_z_weight * jnp.sum(gaps)
-    # = sum_k qr_k + penalty: `prediction` took data_weight sum_k data_k off the value
-    loss = prediction + data_weight * jnp.sum(jax.lax.stop_gradient(data_term)) + penalty
+    # the value sum_k qr_k + penalty, the gradient of `prediction` + penalty
+    loss = jnp.sum(qr) + penalty + (prediction - jax.lax.stop_gradient(prediction))
     return loss, (jnp.mean(qr), gaps)
 
 
