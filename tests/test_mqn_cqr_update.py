@@ -246,6 +246,7 @@ def test_critic_read_in_blocks_of_the_batch_gives_the_same_update(monkeypatch):
     losses, same step (to Adam's sign-like first step, the parameters agree to a few learning
     rates only where a gradient is ~0; the gradients themselves: the tests below)."""
     monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
+    monkeypatch.setattr(networks, "BLOCK_MIN_ELEMENTS", 1)
     batch, key = _batch(7), jax.random.PRNGKey(8)
     state = _initial_state("mqn")
     updates = [jax.jit(functools.partial(mqn_cqr.update, _config(**RELEASED,
@@ -282,6 +283,7 @@ def test_prediction_terms_in_blocks_equal_the_plain_loss(overrides, monkeypatch)
     mean(Z_k); the same value, qr, data terms and gradient of a nonlinear function of it."""
     state = _initial_state("mqn")
     monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
+    monkeypatch.setattr(networks, "BLOCK_MIN_ELEMENTS", 1)
     weight = jnp.asarray(0.7)
 
     def reference(config, params):
@@ -307,7 +309,8 @@ def test_prediction_terms_in_blocks_equal_the_plain_loss(overrides, monkeypatch)
     aux_ref, g_ref = run(reference, _config(**overrides))
     for blocks in (1, 4):
         config = _config(**overrides, critic_batch_blocks=blocks)
-        assert networks.block_count(BATCH, config.n_quantiles, blocks) == blocks
+        assert networks.block_count(BATCH, config.n_quantiles, blocks,
+                                    width=config.hidden) == blocks
         aux, g = run(terms, config)
         for a, b in zip(aux_ref, aux, strict=True):
             np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
@@ -326,6 +329,7 @@ def test_critic_loss_equals_the_loss_written_out(overrides, monkeypatch):
     qr, gaps and critic gradient."""
     state = _initial_state(overrides.get("critic", "mqn"))
     monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
+    monkeypatch.setattr(networks, "BLOCK_MIN_ELEMENTS", 1)
     whole = _config(**overrides, penalty_by_fraction=False)
     obs, act, pred, targ, target = _prediction_problem(whole)
     rng = np.random.default_rng(8)
@@ -373,6 +377,7 @@ def test_actor_risk_sum_in_blocks_equals_estimate_risk(overrides, monkeypatch):
     block) against sum_s min_k estimate_risk(...): the same value and action gradient."""
     state = _initial_state("mqn")
     monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
+    monkeypatch.setattr(networks, "BLOCK_MIN_ELEMENTS", 1)
     rng = np.random.default_rng(4)
     obs = jnp.asarray(rng.standard_normal((BATCH, OBS_DIM)), jnp.float32)
     action = jnp.asarray(rng.uniform(-1, 1, (BATCH, ACT_DIM)), jnp.float32)
@@ -485,6 +490,7 @@ def test_penalty_by_fraction_equals_the_whole_set(overrides, monkeypatch):
     z_ref, g_ref = _penalty_reading(_config(**overrides, penalty_by_fraction=False), state,
                                     obs, ood)
     monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
+    monkeypatch.setattr(networks, "BLOCK_MIN_ELEMENTS", 1)
     config = _config(**overrides, penalty_batch_blocks=4)
     assert networks.block_count(BATCH, 6, 4) == 4
     z, g = _penalty_reading(config, state, obs, ood)
@@ -533,6 +539,7 @@ def test_penalty_gaps_by_fraction_equal_the_whole_set(overrides, monkeypatch):
         direct = np.asarray(z_ood).mean(axis=(1, 2))
     np.testing.assert_allclose(gaps_ref, direct, rtol=1e-5, atol=1e-5)
     monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)  # 4 blocks (1: tests/test_networks.py)
+    monkeypatch.setattr(networks, "BLOCK_MIN_ELEMENTS", 1)
     config = _config(**overrides, penalty_batch_blocks=4)
     (gaps, *_), g = _penalty_gaps(config, state, obs, ood, log_q)
     np.testing.assert_allclose(gaps, gaps_ref, rtol=1e-5, atol=1e-5)
@@ -541,9 +548,17 @@ def test_penalty_gaps_by_fraction_equal_the_whole_set(overrides, monkeypatch):
 
 
 @given(batch=st.integers(1, 300), actions=st.integers(1, 40), most=st.integers(1, 16),
-       min_rows=st.integers(1, 2000))
-def test_block_count_is_the_largest_allowed_divisor(batch, actions, most, min_rows):
-    blocks = networks.block_count(batch, actions, most, min_rows)
+       min_rows=st.integers(1, 2000), width=st.one_of(st.none(), st.integers(1, 1024)))
+def test_block_count_is_the_largest_allowed_divisor(batch, actions, most, min_rows, width):
+    blocks = networks.block_count(batch, actions, most, min_rows, width)
     allowed = [d for d in range(1, min(most, batch) + 1)
-               if batch % d == 0 and (batch // d) * actions >= min_rows]
+               if batch % d == 0 and (batch // d) * actions >= min_rows
+               and (width is None or (batch // d) * actions * width >= networks.BLOCK_MIN_ELEMENTS)]
     assert blocks == (max(allowed) if allowed else 1)
+
+
+def test_critic_blocks_split_hopper_sized_passes_but_not_pointmass_sized_ones():
+    """The measured cases: hopper sizes (batch 256, N = 32, hidden 256) in 8 blocks; the
+    quick start's PointMass (batch 128, N = 16, hidden 64) whole, where blocks were slower."""
+    assert networks.block_count(256, 32, 8, width=256) == 8
+    assert networks.block_count(128, 16, 8, width=64) == 1

@@ -679,6 +679,7 @@ def test_quantiles_in_blocks_equal_the_whole_batch(mqn_params, iqn_params, kind,
     pass) against the whole batch: per-input sorted sets, and one set shared by every input
     (a partial set under `width`, read through its grid)."""
     monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
+    monkeypatch.setattr(networks, "BLOCK_MIN_ELEMENTS", 1)
     params = iqn_params if kind[0] == "iqn" else mqn_params
     rng = np.random.default_rng(5)
     obs = rng.standard_normal((8, OBS)).astype(np.float32)

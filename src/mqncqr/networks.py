@@ -174,13 +174,22 @@ class MQNCritic(nn.Module):
 
 
 BLOCK_MIN_ROWS = 512  # rows per critic below which a block of the batch is not split further
+# activations (rows x hidden width) per critic below which a critic's pass over the batch is
+# not split (`width` of block_count): it fits in cache whole, and blocks only add overhead
+# (PointMass, hidden 64: 126 updates/s whole against 93 in 4 blocks,
+# scripts/pointmass_blocks_ab.py)
+BLOCK_MIN_ELEMENTS = 512 * 256
 
 
-def block_count(batch: int, rows_per_item: int, most: int, min_rows: int | None = None) -> int:
+def block_count(batch: int, rows_per_item: int, most: int, min_rows: int | None = None,
+                width: int | None = None) -> int:
     """Blocks of a batch evaluated one after the other: the largest divisor of `batch` not
     above `most` that leaves at least `min_rows` rows per block (smaller matmuls lose more to
-    overhead than they gain in cache), and at least one block."""
+    overhead than they gain in cache), and, given the layers' `width`, at least
+    BLOCK_MIN_ELEMENTS activations per block; at least one block."""
     min_rows = BLOCK_MIN_ROWS if min_rows is None else min_rows
+    if width is not None:
+        min_rows = max(min_rows, -(-BLOCK_MIN_ELEMENTS // width))
     for blocks in range(min(most, batch), 0, -1):
         if batch % blocks == 0 and (batch // blocks) * rows_per_item >= min_rows:
             return blocks
@@ -263,7 +272,7 @@ class Critic:
         blocks = 1
         if self.batch_blocks > 1 and lead:
             blocks = block_count(lead[0], math.prod(lead[1:]) * tau.shape[-1],
-                                 self.batch_blocks)
+                                 self.batch_blocks, width=self.hidden)
         if blocks == 1:
             return self._quantiles(params, obs, act, tau, fractions.full)
         # Blocks of the batch, one after the other: each block's activations stay in cache,

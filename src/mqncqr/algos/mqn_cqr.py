@@ -132,7 +132,8 @@ class MQNCQRConfig:
     """Most blocks of the batch for `penalty_by_fraction` (see `networks.block_count`): small
     blocks keep one fraction's activations in cache."""
     critic_batch_blocks: int = 8
-    """Most blocks of the batch (see `networks.block_count`) for the critic's passes over the
+    """Most blocks of the batch (see `networks.block_count`: a pass small enough to stay in
+    cache whole, as on PointMass, is not split) for the critic's passes over the
     dataset actions and the actor's risk (1: the whole batch at once). The prediction's loss
     and the actor's risk are sums over states: each block's value and gradient are computed
     together while its activations are in cache (`blocks.block_sum`); the TD target is read
@@ -346,7 +347,7 @@ def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pre
     while in cache: the same numbers as the whole batch (tests/test_mqn_cqr_update.py).
     """
     batch, n = obs.shape[0], pred.tau.shape[-1]
-    blocks = block_count(batch, n, config.critic_batch_blocks)
+    blocks = block_count(batch, n, config.critic_batch_blocks, width=config.hidden)
 
     def terms(params, _, data, data_weight):  # b states -> their share of the sums
         o, a, tau, widths, y, y_weights = data
@@ -382,7 +383,7 @@ def actor_risk_sum(config: MQNCQRConfig, critic: Critic, critic_params, obs, act
 
     data = (obs,) + tuple(jnp.broadcast_to(x, (batch, k))
                           for x in (fractions.tau, fractions.widths, weights))
-    blocks = block_count(batch, k, config.critic_batch_blocks)
+    blocks = block_count(batch, k, config.critic_batch_blocks, width=config.hidden)
     return block_sum(risk_sum, blocks, (), action, data, critic_params)[0]
 
 
