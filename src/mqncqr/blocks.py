@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 
-def _split(blocks: int, tree):
+def split_blocks(blocks: int, tree):
     """Leading batch axis [B, ...] -> [blocks, B / blocks, ...], leaf by leaf."""
     return jax.tree.map(lambda x: x.reshape((blocks, x.shape[0] // blocks) + x.shape[1:]), tree)
 
@@ -57,7 +57,7 @@ def block_sum(fn, blocks: int, params, inputs, data, shared=()):
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
 def _block_sum(fn, blocks, params, inputs, data, shared):
     value, aux = jax.lax.map(lambda xs: fn(params, xs[0], xs[1], shared),
-                             _split(blocks, (inputs, data)))
+                             split_blocks(blocks, (inputs, data)))
     return jnp.sum(value), jax.lax.stop_gradient(_sum_blocks(aux))
 
 
@@ -71,12 +71,11 @@ def _block_sum_fwd(fn, blocks, params, inputs, data, shared):
                  jax.tree.map(jnp.add, d_params, g_params))
         return carry, g_inputs
 
-    xs = _split(blocks, (inputs, data))
+    xs = split_blocks(blocks, (inputs, data))
     first = jax.tree.map(lambda x: x[0], xs)
-    aux_shape = jax.eval_shape(lambda p, x: fn(p, x[0], x[1], shared)[1], params, first)
-    zeros = (jnp.zeros((), jnp.result_type(float)),
-             jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), aux_shape),
-             jax.tree.map(jnp.zeros_like, params))
+    value_aux = jax.eval_shape(lambda p, x: fn(p, x[0], x[1], shared), params, first)
+    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), value_aux) + (
+        jax.tree.map(jnp.zeros_like, params),)
     (value, aux, d_params), d_inputs = jax.lax.scan(block, zeros, xs)
     return (value, jax.lax.stop_gradient(aux)), (d_params, _merge(d_inputs))
 

@@ -15,6 +15,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from mqncqr.blocks import split_blocks
 from mqncqr.fractions import Fractions
 
 ANCHORS = ("bottom", "median")
@@ -279,10 +280,9 @@ class Critic:
         # and under differentiation its forward is recomputed in the backward pass instead
         # of stored (jax.checkpoint). The same numbers (docs/performance.md).
         per_item = tau.ndim - 1 == len(lead) and tau.shape[0] == lead[0]
-        split = lambda x: x.reshape((blocks, x.shape[0] // blocks) + x.shape[1:])  # noqa: E731
         block = jax.checkpoint(lambda xs: self._quantiles(
             params, xs[0], xs[1], xs[2] if per_item else tau, fractions.full))
-        z = jax.lax.map(block, (split(obs), split(act)) + ((split(tau),) if per_item else ()))
+        z = jax.lax.map(block, split_blocks(blocks, (obs, act) + ((tau,) if per_item else ())))
         z = jnp.moveaxis(z, 0, 1)  # [E, blocks, B / blocks, ..., K]
         return z.reshape((z.shape[0], lead[0]) + z.shape[3:])
 
@@ -475,12 +475,8 @@ def _loop_range_vmap(axis_size, in_batched, weights):
 
 def _state_blocks(parts: _ColumnParts, obs, act, tau, weights, data):
     """(the blocks of states to scan over, block -> (obs [b, M, S], act, data, tau, weights))."""
-    blocks, batch = parts.blocks, act.shape[0]
-    split = lambda x: x.reshape((blocks, batch // blocks) + x.shape[1:])  # noqa: E731
     shared = tau.shape[0] == 1  # one set for every state: embedded once, never split
-    xs = (split(obs), split(act), jax.tree.map(split, data))
-    if not shared:
-        xs = xs + (split(tau), split(weights))
+    xs = split_blocks(parts.blocks, (obs, act, data) + (() if shared else (tau, weights)))
 
     def unpack(xs):
         o, a, d = xs[:3]

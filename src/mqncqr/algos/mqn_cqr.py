@@ -22,7 +22,7 @@ from mqncqr.algos.common import (
     target_entropy_of,
     temperature_step,
 )
-from mqncqr.blocks import block_sum
+from mqncqr.blocks import block_sum, split_blocks
 from mqncqr.data.dataset import Batch
 from mqncqr.diagnostics import crossing_ratio, tail_means
 from mqncqr.fractions import SCHEMES, Fractions, fixed_fractions, sample_fractions
@@ -265,9 +265,8 @@ def penalty_values(config: MQNCQRConfig, critic: Critic, params, obs, ood_action
     batch, m = ood_action.shape[:2]
     if by_fraction := _by_fraction_reading(config, critic, fractions, index, batch, m):
         tau, index, blocks = by_fraction
-        split = lambda x: x.reshape((blocks, x.shape[0] // blocks) + x.shape[1:])  # noqa: E731
         shared = tau.shape[0] == 1  # one set for every state (tau_c's grid): embedded once
-        blocked = (split(obs), split(ood_action)) + (() if shared else (split(tau),))
+        blocked = split_blocks(blocks, (obs, ood_action) + (() if shared else (tau,)))
         values = jax.lax.map(lambda xs: critic.read_index(
             params, xs[0][:, None, :], xs[1], tau if shared else xs[2], index),
             blocked)  # [blocks, E, B/blocks, M]
