@@ -4,8 +4,10 @@ The by-fraction penalty became fast by working on cache-sized blocks. This probe
 same idea to the critic's prediction pass alone (`mqn-cqr-paper` sizes: twin released MQN
 critics, batch 256, N = 32, hidden 256): the batch is split into `blocks` blocks evaluated
 one after the other by `lax.map`, optionally with `jax.checkpoint` so that the backward pass
-recomputes each block instead of storing it. It times the forward and the forward +
-backward (parameter gradients of an L1 stand-in for the quantile loss), best of `rounds`.
+recomputes each block instead of storing it, or by `blocks.block_sum`, which computes each
+block's gradient with its value (what the update does since session 10). It times the
+forward and the forward + backward (parameter gradients of an L1 stand-in for the quantile
+loss), best of `rounds`.
 
     python scripts/critic_blocks_probe.py --json docs/results/critic_blocks_probe.json
 """
@@ -18,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from mqncqr import bench
+from mqncqr.blocks import block_sum
 from mqncqr.fractions import Fractions, sample_fractions
 from mqncqr.io import write_json_atomic
 from mqncqr.networks import Critic
@@ -33,12 +36,12 @@ def probe(batch: int = 256, n: int = 32, rounds: int = 3) -> dict:
     fractions = sample_fractions("iqn", keys[2], batch, n)
     target = jax.random.normal(keys[3], (batch, n))
 
-    def loss(blocks: int, remat: bool):
-        def one(p, xs):  # one block -> its share of the loss
-            o, a, tau, t = xs
-            z = critic.quantiles(p, o, a, Fractions(tau, jnp.ones_like(tau), True))
-            return jnp.sum(jnp.abs(z - t[None]))
+    def one(p, xs):  # one block -> its share of the loss
+        o, a, tau, t = xs
+        z = critic.quantiles(p, o, a, Fractions(tau, jnp.ones_like(tau), True))
+        return jnp.sum(jnp.abs(z - t[None]))
 
+    def loss(blocks: int, remat: bool):
         block = jax.checkpoint(one) if remat else one
 
         def total(p, o, a):
@@ -50,17 +53,27 @@ def probe(batch: int = 256, n: int = 32, rounds: int = 3) -> dict:
 
         return total
 
+    def per_block_gradient(blocks: int):  # each block's gradient with its value (block_sum)
+        def block(p, _, data, shared):
+            return one(p, data), ()
+
+        def total(p, o, a):
+            return block_sum(block, blocks, p, (), (o, a, fractions.tau, target))[0]
+
+        return total
+
     rows = []
-    for blocks in (1, 2, 4, 8, 16):
-        for remat in (False, True) if blocks > 1 else (False,):
-            fn = loss(blocks, remat)
-            rows.append({"blocks": blocks, "recomputed": remat,
+    for blocks in (1, 2, 4, 8, 16, 32):
+        for mode in ("stored", "recomputed", "gradient per block") if blocks > 1 else ("stored",):
+            fn = (per_block_gradient(blocks) if mode == "gradient per block"
+                  else loss(blocks, mode == "recomputed"))
+            rows.append({"blocks": blocks, "recomputed": mode == "recomputed", "mode": mode,
                          "forward_ms": bench.compiled_ms(fn, (params, obs, act),
                                                          rounds=rounds),
                          "forward_backward_ms": bench.compiled_ms(
                              jax.grad(fn), (params, obs, act), rounds=rounds)})
             row = rows[-1]
-            print(f"blocks {blocks:2d} recomputed {remat!s:5s}: forward {row['forward_ms']:6.1f}"
+            print(f"blocks {blocks:2d} {mode:18s}: forward {row['forward_ms']:6.1f}"
                   f" ms, forward + backward {row['forward_backward_ms']:6.1f} ms", flush=True)
     return {"batch": batch, "n_quantiles": n, "critic": "released MQN, twin, hidden 256",
             "rounds": rounds, "rows": rows, "machine": bench.machine()}
