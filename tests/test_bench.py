@@ -77,6 +77,11 @@ def test_by_fraction_flops_matches_the_third_layer_of_the_full_set_program():
     width = dataclasses.replace(on, anchor="median", gap_weight="width", grid_size=8)
     assert bench.by_fraction_flops(width) == 0.0
     assert bench.by_fraction_flops(dataclasses.replace(on, anchor="median")) is None
+    # the `paper` penalty under `count` is read in the prediction's pass: no loop to count
+    paper = dataclasses.replace(on, penalty="paper")
+    assert bench.by_fraction_flops(paper) == 0.0
+    looped = dataclasses.replace(paper, penalty_in_prediction=False)
+    assert bench.by_fraction_flops(looped) == column / 6 * 3 * (4.5 - 8)  # 1 action, not 6
 
 
 def test_the_by_fraction_gaps_run_three_third_layer_passes_per_fraction():

@@ -297,7 +297,7 @@ def test_prediction_terms_in_blocks_equal_the_plain_loss(overrides, monkeypatch)
     def terms(config, params):
         obs, act, pred, targ, target = _prediction_problem(config)
         return mqn_cqr.prediction_terms(config, config.critic_net, params, obs, act, pred,
-                                        target, targ.weights, weight)
+                                        target, targ.weights, weight)[:3]
 
     def run(fn, config):
         def f(params):
@@ -320,6 +320,7 @@ def test_prediction_terms_in_blocks_equal_the_plain_loss(overrides, monkeypatch)
 
 @pytest.mark.parametrize("overrides", [
     dict(), dict(RELEASED, lagrange_threshold=-1.0), dict(RELEASED, penalty="paper"),
+    dict(RELEASED, penalty="paper", penalty_in_prediction=False),
     dict(n_target_quantiles=12, fraction_scheme="fixed", penalty="none"),
     dict(critic="iqn", n_target_quantiles=12)])
 def test_critic_loss_equals_the_loss_written_out(overrides, monkeypatch):
@@ -545,6 +546,56 @@ def test_penalty_gaps_by_fraction_equal_the_whole_set(overrides, monkeypatch):
     np.testing.assert_allclose(gaps, gaps_ref, rtol=1e-5, atol=1e-5)
     for a, b in zip(g_ref, g, strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
+
+
+@pytest.mark.parametrize("anchor", ["bottom", "median"])
+def test_paper_penalty_in_prediction_equals_the_penalty_alone(anchor, monkeypatch):
+    """`penalty_in_prediction` (the `paper` penalty's policy action read beside the dataset
+    action in the prediction's blocks) against the penalty read on its own (by fraction):
+    the same loss, gaps and critic gradient at indices across the set, and under a `vmap`
+    over two indices each lane equals itself alone."""
+    state = _initial_state("mqn")
+    monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
+    monkeypatch.setattr(networks, "BLOCK_MIN_ELEMENTS", 1)
+    overrides = dict(RELEASED, anchor=anchor, penalty="paper", n_quantiles=20,
+                     critic_batch_blocks=4)
+    fused, alone = (_config(**overrides, penalty_in_prediction=flag) for flag in (True, False))
+    assert mqn_cqr.penalty_in_prediction(fused) and not mqn_cqr.penalty_in_prediction(alone)
+    obs, act, pred, targ, target = _prediction_problem(fused)
+    ood_action = jnp.asarray(np.random.default_rng(5).uniform(-1, 1, (BATCH, 1, ACT_DIM)),
+                             jnp.float32)
+    fractions, _ = mqn_cqr.penalty_fraction(fused, jax.random.PRNGKey(2), pred, (BATCH, 1))
+    batch = Batch(obs=obs, actions=act, rewards=None, next_obs=None, dones=None)
+
+    def loss_and_grad(config):
+        def loss(params, index):
+            return mqn_cqr.critic_loss_of(params, config, batch, pred, target, targ.weights,
+                                          (ood_action, jnp.zeros((BATCH, 1)), fractions,
+                                           index), jnp.asarray(0.0))
+        return jax.jit(jax.value_and_grad(loss, has_aux=True))
+
+    run_fused, run_alone = loss_and_grad(fused), loss_and_grad(alone)
+    lanes = jax.jit(jax.vmap(loss_and_grad(fused), in_axes=(None, 0)))
+    indices = (0, 3, 7, 8, 15, 16, 19)
+    results = {}
+    for index in indices:
+        (loss, (qr, gaps)), g = run_fused(state.critic_params, jnp.asarray(index))
+        (loss_ref, (qr_ref, gaps_ref)), g_ref = run_alone(state.critic_params,
+                                                          jnp.asarray(index))
+        results[index] = (loss, gaps, g)
+        np.testing.assert_allclose(loss, loss_ref, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(qr, qr_ref, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(gaps, gaps_ref, rtol=1e-5, atol=1e-5)
+        for a, b in zip(_leaves(g_ref), _leaves(g), strict=True):
+            np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
+    (loss, (_, gaps)), g = lanes(state.critic_params, jnp.asarray([3, 19]))
+    for lane, index in enumerate((3, 19)):
+        loss_ref, gaps_ref, g_ref = results[index]
+        np.testing.assert_allclose(loss[lane], loss_ref, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(gaps[lane], gaps_ref, rtol=1e-5, atol=1e-5)
+        for a, b in zip(_leaves(g_ref), _leaves(jax.tree.map(lambda x, lane=lane: x[lane], g)),
+                        strict=True):
+            np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
 
 
 @given(batch=st.integers(1, 300), actions=st.integers(1, 40), most=st.integers(1, 16),

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mqncqr.algos import get_algorithm
+from mqncqr.algos.mqn_cqr import penalty_in_prediction
 from mqncqr.data.dataset import Batch
 from mqncqr.train import make_train_chunk
 
@@ -201,7 +202,7 @@ def by_fraction_flops(config) -> float | None:
     the loop is not used, None when V is not known in closed form (the median anchor under
     `count`)."""
     if (not getattr(config, "penalty_by_fraction", False) or config.critic != "mqn"
-            or config.penalty == "none"):
+            or config.penalty == "none" or penalty_in_prediction(config)):
         return 0.0
     column = penalty_column_flops(config)
     if config.gap_weight == "width":  # tau_c and its grid: all G cells are needed

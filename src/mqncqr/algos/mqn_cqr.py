@@ -128,6 +128,13 @@ class MQNCQRConfig:
     depends on (j <= index under the bottom anchor), in blocks of the batch, the gap's
     gradient computed with it block by block (`Critic.read_index_reduced`): the same gaps
     and gradients as evaluating the whole set at once (off), faster and far smaller here."""
+    penalty_in_prediction: bool = True
+    """MQN `count` with the `paper` penalty: evaluate the penalty's policy action in the
+    prediction's own pass, beside the dataset action at the same fractions (under `count`
+    the penalty reads the prediction's set), its fraction features shared and its gradient
+    computed block by block with the prediction's; off: the penalty on its own
+    (`penalty_by_fraction`). The same gaps and gradients; on (the default) +11-12% on
+    mqn-cqr-paper and +29-39% on 5 vmapped seeds of it here (docs/performance.md)."""
     penalty_batch_blocks: int = 8
     """Most blocks of the batch for `penalty_by_fraction` (see `networks.block_count`): small
     blocks keep one fraction's activations in cache."""
@@ -320,6 +327,14 @@ def penalty_ood_terms(config: MQNCQRConfig, critic: Critic, params, obs, ood_act
     return jnp.mean(per_state(z_ood, ood_logq), axis=1)  # [E, B, M] -> [E]
 
 
+def penalty_in_prediction(config: MQNCQRConfig) -> bool:
+    """Whether the `paper` penalty is read in the prediction's own pass (the field
+    `penalty_in_prediction`): under `count` its fractions are the prediction's set, and it
+    reads one action per state, so its rows cost no more than the dataset action's."""
+    return (config.penalty_in_prediction and config.penalty == "paper"
+            and config.critic == "mqn" and config.gap_weight == "count")
+
+
 def gap_weight_in_loss(config: MQNCQRConfig, log_alpha_prime):
     """d(critic loss) / d(gap_k) of the `cql` penalty, the same for every k: its conservative
     term is linear in the gaps (w alpha' with the Lagrange multiplier, w without it). Taken
@@ -332,36 +347,55 @@ def gap_weight_in_loss(config: MQNCQRConfig, log_alpha_prime):
 
 
 def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pred: Fractions,
-                     target, target_weights, data_weight):
+                     target, target_weights, data_weight, penalty=None):
     """The critic loss's terms that read Z at the dataset actions, and their gradient.
 
-    Returns (sum_k qr_k - data_weight * sum_k data_k, qr [E], data [E]): qr_k the quantile
-    Huber loss of critic k (eq. 18-20), data_k the mean of its Z(s, a, tau_i), the `cql`
-    gap's second term. The first is the one to differentiate (qr and data are values only).
-    obs [B, S], act [B, A], pred [B, N], target and target_weights [B, N'] (constants),
-    data_weight: `gap_weight_in_loss` (0 unless `cql`).
+    Returns (sum_k qr_k - data_weight * sum_k data_k + w * sum_k ood_k, qr [E], data [E],
+    ood [E]): qr_k the quantile Huber loss of critic k (eq. 18-20), data_k the mean of its
+    Z(s, a, tau_i), the `cql` gap's second term. The first is the one to differentiate (the
+    others are values only). obs [B, S], act [B, A], pred [B, N], target and target_weights
+    [B, N'] (constants), data_weight: `gap_weight_in_loss` (0 unless `cql`).
+
+    penalty: None (ood = 0), or (actions [B, M, A], index, w) of a penalty read at the
+    prediction's own fractions (`penalty_in_prediction`): ood_k is the mean over states and
+    actions of Z_k(s, a_m, tau_index), evaluated in the same pass as the dataset actions, the
+    fraction features phi(tau_i) computed once for all 1 + M actions of a state.
 
     With `critic_batch_blocks` > 1, it is a sum over blocks of states computed with its
     gradient block by block (`blocks.block_sum`), each block's activations back-propagated
     while in cache: the same numbers as the whole batch (tests/test_mqn_cqr_update.py).
     """
     batch, n = obs.shape[0], pred.tau.shape[-1]
-    blocks = block_count(batch, n, config.critic_batch_blocks, width=config.hidden)
+    ood_action, index, ood_weight = (None, 0, 0.0) if penalty is None else penalty
+    m = 0 if ood_action is None else ood_action.shape[1]
+    blocks = block_count(batch, n * (1 + m), config.critic_batch_blocks, width=config.hidden)
 
-    def terms(params, _, data, data_weight):  # b states -> their share of the sums
-        o, a, tau, widths, y, y_weights = data
-        z = critic.quantiles(params, o, a, Fractions(tau, widths, pred.full))  # [E, b, N]
+    def terms(params, _, data, shared):  # b states -> their share of the sums
+        o, a, tau, widths, y, y_weights, a_ood = data
+        data_weight, index, ood_weight = shared
+        if a_ood is None:
+            z = critic.quantiles(params, o, a, Fractions(tau, widths, pred.full))  # [E, b, N]
+            ood = jnp.zeros(z.shape[0])
+        else:  # all 1 + M actions of a state in one pass, sharing phi(tau_i)
+            actions = jnp.concatenate([a[:, None, :], a_ood], axis=1)  # [b, 1 + M, A]
+            z_all = critic.quantiles(params, o[:, None, :], actions, Fractions(
+                tau[:, None, :], widths[:, None, :], pred.full))  # [E, b, 1 + M, N]
+            z = z_all[:, :, 0]  # [E, b, N]
+            ood = jnp.sum(jnp.take(z_all[:, :, 1:], index, axis=-1), axis=(1, 2)) / (
+                batch * m)  # [E]
         share = o.shape[0] / batch
         qr = share * jax.vmap(lambda zk: quantile_huber_loss(
             zk, tau, y, y_weights, config.kappa))(z)  # [E]
         data_term = jnp.sum(z, axis=(1, 2)) / (batch * n)  # [E]
-        return jnp.sum(qr) - data_weight * jnp.sum(data_term), (qr, data_term)
+        value = jnp.sum(qr) - data_weight * jnp.sum(data_term) + ood_weight * jnp.sum(ood)
+        return value, (qr, data_term, ood)
 
     data = (obs, act, jnp.broadcast_to(pred.tau, (batch, n)),
             jnp.broadcast_to(pred.widths, (batch, n)), target,
-            jnp.broadcast_to(target_weights, target.shape))
-    value, (qr, data_term) = block_sum(terms, blocks, params, (), data, data_weight)
-    return value, qr, data_term
+            jnp.broadcast_to(target_weights, target.shape), ood_action)
+    shared = (data_weight, jnp.asarray(index), jnp.asarray(ood_weight))
+    value, (qr, data_term, ood) = block_sum(terms, blocks, params, (), data, shared)
+    return value, qr, data_term, ood
 
 
 def actor_risk_sum(config: MQNCQRConfig, critic: Critic, critic_params, obs, action,
@@ -395,18 +429,24 @@ def critic_loss_of(critic_params, config: MQNCQRConfig, batch: Batch, pred: Frac
     The conservative term is linear in the gaps with the same weight on each
     (`gap_weight_in_loss`), so the `cql` gap's data term, whose Z values are the
     prediction's, is differentiated inside `prediction_terms` (block by block with
-    `critic_batch_blocks` > 1) and enters the gaps here as a value only.
+    `critic_batch_blocks` > 1) and enters the gaps here as a value only; so does the whole
+    `paper` gap when `penalty_in_prediction` reads it in the same pass.
     """
     critic = config.critic_net
     ood_action, ood_logq, ood_fractions, ood_index = ood
     data_weight = gap_weight_in_loss(config, log_alpha_prime)  # 0 unless `cql`
+    fused = penalty_in_prediction(config)
     with jax.named_scope("prediction"):
-        prediction, qr, data_term = prediction_terms(
+        prediction, qr, data_term, ood_term = prediction_terms(
             config, critic, critic_params, batch.obs, batch.actions, pred, target,
-            target_weights, data_weight)  # sum_k qr_k - data_weight sum_k data_k, [E], [E]
+            target_weights, data_weight,
+            (ood_action, ood_index, config.min_z_weight) if fused else None)
     gaps = jnp.zeros(qr.shape[0])
     penalty = jnp.asarray(0.0)
-    if config.penalty != "none":
+    if fused:  # eq. 15, its value only: its gradient is in `prediction`
+        gaps = ood_term
+        penalty = config.min_z_weight * jnp.sum(gaps)
+    elif config.penalty != "none":
         with jax.named_scope("penalty"):
             gaps = penalty_ood_terms(config, critic, critic_params, batch.obs, ood_action,
                                      ood_logq, ood_fractions, ood_index)  # [E]
