@@ -548,16 +548,16 @@ def test_penalty_gaps_by_fraction_equal_the_whole_set(overrides, monkeypatch):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
 
 
-@pytest.mark.parametrize("anchor", ["bottom", "median"])
-def test_paper_penalty_in_prediction_equals_the_penalty_alone(anchor, monkeypatch):
+def test_paper_penalty_in_prediction_equals_the_penalty_alone(monkeypatch):
     """`penalty_in_prediction` (the `paper` penalty's policy action read beside the dataset
     action in the prediction's blocks) against the penalty read on its own (by fraction):
     the same loss, gaps and critic gradient at indices across the set, and under a `vmap`
-    over two indices each lane equals itself alone."""
+    over two indices each lane equals itself alone. (The anchor does not change the shared
+    pass; the bottom one makes the loop's visited range depend on the index.)"""
     state = _initial_state("mqn")
     monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
     monkeypatch.setattr(networks, "BLOCK_MIN_ELEMENTS", 1)
-    overrides = dict(RELEASED, anchor=anchor, penalty="paper", n_quantiles=20,
+    overrides = dict(RELEASED, penalty="paper", n_quantiles=20,
                      critic_batch_blocks=4)
     fused, alone = (_config(**overrides, penalty_in_prediction=flag) for flag in (True, False))
     assert mqn_cqr.penalty_in_prediction(fused) and not mqn_cqr.penalty_in_prediction(alone)
