@@ -150,6 +150,17 @@ def test_memory_bandwidth_counts_the_bytes_read_and_written(monkeypatch):
     assert float(seen["out"][0]) == pytest.approx(1.0001**4)  # the passes did run
 
 
+def test_machine_records_the_cpu_model(tmp_path):
+    """The model name from a cpuinfo file (the first processor's), and what `platform`
+    knows when there is none; `machine()` carries it."""
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nmodel name\t: Example CPU 9000 @ 3.0GHz\nflags\t: avx\n"
+                    "processor\t: 1\nmodel name\t: Other\n")
+    assert bench.cpu_model(str(info)) == "Example CPU 9000 @ 3.0GHz"
+    assert bench.cpu_model(str(tmp_path / "missing")) == bench.platform.processor()
+    assert bench.machine()["cpu_model"] == bench.cpu_model()
+
+
 def test_machine_records_the_xla_flags_a_run_was_made_with(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_example=1")
     assert bench.machine()["xla_flags"] == "--xla_cpu_example=1"

@@ -97,16 +97,21 @@ TOO_LARGE_FOR_CPU = ("mqn-cqr-cql-5seeds", "mqn-cqr-cql-whole-set-5seeds")
 DEFAULT_CASES = tuple(n for n in CASES if n not in TOO_LARGE_FOR_CPU)
 
 
-def matmul_ceiling(size: int = 2048, repeats: int = 5) -> float:
-    """GFLOP/s of a large fp32 matmul on this machine (the roofline for dense work)."""
+def matmul_ceiling(size: int = 2048, repeats: int = 5, rounds: int = 3) -> float:
+    """GFLOP/s of a large fp32 matmul on this machine (the roofline for dense work): the best
+    of `rounds` rounds of `repeats` products, since a VM's slow moments would otherwise lower
+    the roofline and raise every fraction of it (one session's consecutive rounds: 175-249)."""
     a = jax.random.normal(jax.random.PRNGKey(0), (size, size), jnp.float32)
     f = jax.jit(lambda x: x @ x)
     f(a).block_until_ready()
-    start = time.perf_counter()
-    for _ in range(repeats):
-        out = f(a)
-    out.block_until_ready()
-    return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
+    best = 0.0
+    for _ in range(rounds):
+        start = time.perf_counter()
+        for _ in range(repeats):
+            out = f(a)
+        out.block_until_ready()
+        best = max(best, 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9)
+    return best
 
 
 def memory_bandwidth(megabytes: float, passes: int = 32) -> float:
@@ -276,8 +281,22 @@ def bench_case(name: str, case: Case, scan_steps: int | None = None, repeats: in
             "call_updates_per_s": [updates_per_call / t for t in call_seconds]}
 
 
+def cpu_model(cpuinfo: str = "/proc/cpuinfo") -> str:
+    """The CPU's model name (Linux's /proc/cpuinfo; else what `platform` knows, maybe ""): a
+    VM can move to another host between runs, and its figures with it."""
+    try:
+        with open(cpuinfo, encoding="utf-8", errors="replace") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name":
+                    return value.strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
 def machine() -> dict:
     return {"platform": platform.platform(), "processor": platform.processor(),
-            "cpu_count": os.cpu_count(), "jax": jax.__version__,
+            "cpu_model": cpu_model(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
             "backend": jax.default_backend(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "devices": [str(d) for d in jax.devices()]}
