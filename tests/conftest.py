@@ -80,8 +80,8 @@ def iqn_params():
 # The suite runs on 2 workers (pytest-xdist, `--dist loadscope`: a module's tests stay on one
 # worker so that its fixtures are built once), and a worker takes modules in collection
 # order. These take minutes each, so they start first and the rest fills the other worker.
-LONGEST_FIRST = ("test_two_paths.py", "test_two_paths_baselines.py", "test_workflow.py",
-                 "test_mqn_cqr_update.py")
+LONGEST_FIRST = ("test_two_paths.py", "test_two_paths_cvar.py", "test_two_paths_baselines.py",
+                 "test_workflow.py", "test_mqn_cqr_update.py")
 
 
 def pytest_collection_modifyitems(items):

@@ -89,11 +89,6 @@ def neutral_run(tmp_path_factory):
     return _train_two_paths("neutral", tmp_path_factory)
 
 
-@pytest.fixture(scope="module")
-def cvar_run(tmp_path_factory):
-    return _train_two_paths("cvar:0.1", tmp_path_factory)
-
-
 def _learned(algo, config, state, action):
     obs = jnp.asarray(np.repeat(START, 64, 0))
     act = jnp.full((64, 1), action)
@@ -104,10 +99,10 @@ def _learned(algo, config, state, action):
     return z, float(np.mean(cvar)), np.asarray(fixed.tau[0])
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("run_name", ["neutral_run", "cvar_run"])
-def test_default_mqn_learns_both_return_distributions(run_name, request):
-    algo, config, state, _, _ = request.getfixturevalue(run_name)
+def check_both_return_distributions(run):
+    """The learned Z of both paths against their closed forms (shared with
+    test_two_paths_cvar.py): CVaR_0.1 near -20 and -5, quantiles within 1, monotone."""
+    algo, config, state, _, _ = run
     z_risky, cvar_risky, tau = _learned(algo, config, state, 0.5)
     z_safe, cvar_safe, _ = _learned(algo, config, state, -0.5)
     assert abs(cvar_risky - (-20.0)) < 2.0, cvar_risky
@@ -119,6 +114,11 @@ def test_default_mqn_learns_both_return_distributions(run_name, request):
 
 
 @pytest.mark.slow
+def test_default_mqn_learns_both_return_distributions_risk_neutral(neutral_run):
+    check_both_return_distributions(neutral_run)
+
+
+@pytest.mark.slow
 def test_neutral_policy_takes_the_risky_path(neutral_run):
     algo, config, state, summary, _ = neutral_run
     assert float(algo.act(config, state, jnp.asarray(START))[0, 0]) >= 0
@@ -126,12 +126,3 @@ def test_neutral_policy_takes_the_risky_path(neutral_run):
     assert final["violation_ratio"] == 1.0
     assert abs(final["mean_return"] - (-4.7)) < 0.5
     assert final["worst_0.1_return"] < -18
-
-
-@pytest.mark.slow
-def test_cvar_policy_takes_the_safe_path(cvar_run):
-    algo, config, state, summary, _ = cvar_run
-    assert float(algo.act(config, state, jnp.asarray(START))[0, 0]) < 0
-    final = summary["final"]
-    assert final["violation_ratio"] == 0.0
-    assert final["worst_0.1_return"] == pytest.approx(-5.0)

@@ -1,7 +1,8 @@
 """Two-paths (Fig. 1): every baseline of SPEC 3 trains end to end on the same data.
 
 A module of its own so that a parallel run (pytest-xdist, one module per worker) can put it
-beside the MQN-CQR runs of test_two_paths.py, the suite's two longest fixtures.
+beside the MQN-CQR runs of test_two_paths.py and test_two_paths_cvar.py, the suite's two
+longest fixtures.
 """
 
 import csv
