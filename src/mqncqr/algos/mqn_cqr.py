@@ -141,7 +141,9 @@ class MQNCQRConfig:
     critic_batch_blocks: int = 8
     """Most blocks of the batch (see `networks.block_count`: a pass small enough to stay in
     cache whole, as on PointMass, is not split) for the critic's passes over the
-    dataset actions and the actor's risk (1: the whole batch at once). The prediction's loss
+    dataset actions and the actor's risk (1: the whole batch at once; with
+    `penalty_in_prediction`, 1 + M times as many for the prediction's 1 + M actions per
+    state, so that a block holds as many rows as without the penalty). The prediction's loss
     and the actor's risk are sums over states: each block's value and gradient are computed
     together while its activations are in cache (`blocks.block_sum`); the TD target is read
     in blocks. The same numbers as the whole batch (tests/test_mqn_cqr_update.py), 0-7%
@@ -368,7 +370,10 @@ def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pre
     batch, n = obs.shape[0], pred.tau.shape[-1]
     ood_action, index, ood_weight = (None, 0, 0.0) if penalty is None else penalty
     m = 0 if ood_action is None else ood_action.shape[1]
-    blocks = block_count(batch, n * (1 + m), config.critic_batch_blocks, width=config.hidden)
+    # 1 + M actions per state: (1 + M) times the blocks, so that each holds as many rows as
+    # the prediction alone (+7% on mqn-cqr-paper against as many blocks, docs/performance.md)
+    blocks = block_count(batch, n * (1 + m), config.critic_batch_blocks * (1 + m),
+                         width=config.hidden)
 
     def terms(params, _, data, shared):  # b states -> their share of the sums
         o, a, tau, widths, y, y_weights, a_ood = data
