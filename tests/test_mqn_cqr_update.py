@@ -575,6 +575,14 @@ def test_paper_penalty_in_prediction_equals_the_penalty_alone(monkeypatch):
         return jax.jit(jax.value_and_grad(loss, has_aux=True))
 
     run_fused, run_alone = loss_and_grad(fused), loss_and_grad(alone)
+    # the shared pass in 2 x 4 blocks of states (a scan); critic_batch_blocks = 1: whole
+    whole = dataclasses.replace(fused, critic_batch_blocks=1)
+    for config, blocked in ((fused, True), (whole, False)):
+        jaxpr = str(jax.make_jaxpr(lambda p, c=config: mqn_cqr.critic_loss_of(
+            p, c, batch, pred, target, targ.weights, (ood_action, jnp.zeros((BATCH, 1)),
+                                                      fractions, jnp.asarray(3)),
+            jnp.asarray(0.0)))(state.critic_params))
+        assert ("scan" in jaxpr) == blocked, config.critic_batch_blocks
     lanes = jax.jit(jax.vmap(loss_and_grad(fused), in_axes=(None, 0)))
     indices = (0, 3, 7, 8, 15, 16, 19)
     results = {}

@@ -371,9 +371,10 @@ def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pre
     ood_action, index, ood_weight = (None, 0, 0.0) if penalty is None else penalty
     m = 0 if ood_action is None else ood_action.shape[1]
     # 1 + M actions per state: (1 + M) times the blocks, so that each holds as many rows as
-    # the prediction alone (+7% on mqn-cqr-paper against as many blocks, docs/performance.md)
-    blocks = block_count(batch, n * (1 + m), config.critic_batch_blocks * (1 + m),
-                         width=config.hidden)
+    # the prediction alone (+7% on mqn-cqr-paper against as many blocks, docs/performance.md);
+    # 1 stays the whole batch
+    most = config.critic_batch_blocks * (1 + m) if config.critic_batch_blocks > 1 else 1
+    blocks = block_count(batch, n * (1 + m), most, width=config.hidden)
 
     def terms(params, _, data, shared):  # b states -> their share of the sums
         o, a, tau, widths, y, y_weights, a_ood = data
