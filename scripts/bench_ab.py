@@ -1,4 +1,4 @@
-"""Paired A/B of one config field on a `mqncqr bench` case.
+"""Paired A/B of one config field (or the case's `batch_devices`) on a `mqncqr bench` case.
 
 This VM's timings move by 10-30% between runs, so two bench runs cannot tell a 10% change.
 This compiles the case once per value of the field, then alternates their calls (value A,
@@ -7,6 +7,7 @@ slow and fast moments fall on every value alike, and reports the median call of 
 
     python scripts/bench_ab.py --case mqn-cqr-paper --field critic_batch_blocks --values 1 8 \\
         --calls 8 --json docs/results/ab_critic_batch_blocks_mqn_cqr_paper.json
+    python scripts/bench_ab.py --case mqn-cqr-paper --field batch_devices --values 1 2
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import jax
 
 from mqncqr import bench
 from mqncqr.io import write_json_atomic
-from mqncqr.train import make_train_chunk
+from mqncqr.train import batch_mesh, make_train_chunk, replicated, request_cpu_devices
 
 
 def _parse(value: str):
@@ -32,17 +33,20 @@ def program(case: bench.Case):
     algo, config, state, data = bench.setup(case)
     seeds = case.seeds if case.seeds > 1 else None
     key = jax.random.split(jax.random.PRNGKey(1), seeds) if seeds else jax.random.PRNGKey(1)
-    args = (state, data, key)
-    chunk = make_train_chunk(algo, config, case.scan_steps, seeds)
+    mesh = batch_mesh(case.batch_devices, config.batch_size)
+    args = (*replicated((state, data), mesh), key)
+    chunk = make_train_chunk(algo, config, case.scan_steps, seeds, mesh)
     return chunk.lower(*args).compile(), args, case.scan_steps * case.seeds
 
 
 def run(case_name: str, field: str, values: list, calls: int) -> dict:
     case = bench.CASES[case_name]
     programs = {}
+    request_cpu_devices(max(values) if field == "batch_devices" else case.batch_devices)
     for value in values:
-        fn, args, steps = program(dataclasses.replace(
-            case, overrides=case.overrides + ((field, value),)))
+        fn, args, steps = program(dataclasses.replace(case, batch_devices=value) if field ==
+                                  "batch_devices" else dataclasses.replace(
+                                      case, overrides=case.overrides + ((field, value),)))
         programs[str(value)] = (fn, args)
     timings = bench.paired_ms(programs, calls)
     for value, timing in timings.items():

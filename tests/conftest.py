@@ -34,6 +34,11 @@ for _name, _value in _CACHE_SETTINGS.items():
     # own process then finds in the cache
     os.environ[_name.upper()] = str(_value)
 
+# two CPU devices, so that `batch_devices = 2` (a minibatch split across devices) is tested
+# in this process; every other program runs on the first, as it would without them
+jax.config.update("jax_num_cpu_devices", 2)
+os.environ["JAX_NUM_CPU_DEVICES"] = "2"  # and in the processes a test starts (the same cache)
+
 HIDDEN, EMBED = 16, 8
 OBS_DIM, ACT_DIM = 3, 2
 

@@ -9,7 +9,24 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mqncqr.blocks import block_sum
+from mqncqr.blocks import block_sum, merge_blocks, split_blocks
+
+
+@settings(max_examples=20, deadline=None)
+@given(per_block=st.integers(1, 6), blocks=st.integers(1, 6), axis=st.integers(0, 2))
+def test_blocks_are_strided_and_merge_back_in_order(per_block, blocks, axis):
+    """Block j holds states j, j + blocks, ... (NumPy slicing), and merge_blocks restores the
+    batch's order, with the blocks axis at any position."""
+    batch = per_block * blocks
+    x = np.arange(batch * 3, dtype=np.float32).reshape(batch, 3)
+    split = np.asarray(split_blocks(blocks, jnp.asarray(x)))  # [blocks, per_block, 3]
+    assert split.shape == (blocks, per_block, 3)
+    for j in range(blocks):
+        np.testing.assert_array_equal(split[j], x[j::blocks])
+    lead = np.zeros((2,) * axis)  # axes in front of the blocks axis
+    moved = np.broadcast_to(split, lead.shape + split.shape)  # [2]*axis + [blocks, b, 3]
+    merged = np.asarray(merge_blocks(jnp.asarray(moved), axis=axis))
+    np.testing.assert_array_equal(merged, np.broadcast_to(x, lead.shape + x.shape))
 
 
 def _per_state(params, x, data, scale):

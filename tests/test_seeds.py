@@ -23,9 +23,9 @@ def vmapped_and_single(tmp_path_factory):
     compiled = []
     original = train_module.make_train_chunk
 
-    def counting(*args):
+    def counting(*args, **kwargs):
         compiled.append(args[2:])
-        return original(*args)
+        return original(*args, **kwargs)
 
     train_module.make_train_chunk = counting
     try:

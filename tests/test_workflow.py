@@ -65,8 +65,8 @@ def test_resume_after_interruption_gives_identical_parameters_and_logs(tmp_path,
     original = train_module.make_train_chunk
     calls = []
 
-    def interrupting_chunk(*args):
-        chunk = original(*args)
+    def interrupting_chunk(*args, **kwargs):
+        chunk = original(*args, **kwargs)
 
         def wrapped(*a):
             out = chunk(*a)

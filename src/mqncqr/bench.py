@@ -30,7 +30,7 @@ import numpy as np
 from mqncqr.algos import get_algorithm
 from mqncqr.algos.mqn_cqr import penalty_in_prediction
 from mqncqr.data.dataset import Batch
-from mqncqr.train import make_train_chunk
+from mqncqr.train import batch_mesh, make_train_chunk, replicated
 
 HOPPER = dict(obs_dim=11, act_dim=3)
 RELEASED_MQN = dict(anchor="bottom", gap_weight="count", nonneg="relu")
@@ -46,6 +46,8 @@ class Case:
     # in training at K = 250 (scripts/bench_k_sweep.py: the paper case gains 18-24% from K = 2
     # to 16 and is flat from 8)
     scan_steps: int = 16
+    # > 1: each minibatch split across this many devices (`--batch-devices`)
+    batch_devices: int = 1
 
 
 CASES = {
@@ -68,6 +70,14 @@ CASES = {
     "mqn-cqr-cql-fast": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8)),
                              scan_steps=8),
     "mqn-cqr-paper": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items())),
+    # the same three split across 2 CPU devices (`--batch-devices 2`), whose programs run
+    # side by side on the 2 cores (for the rest of this table one device uses both)
+    "mqn-cqr-cql-2dev": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql").items()),
+                             scan_steps=8, batch_devices=2),
+    "mqn-cqr-cql-fast-2dev": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8)),
+                                  scan_steps=8, batch_devices=2),
+    "mqn-cqr-paper-2dev": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items()),
+                               batch_devices=2),
     "mqn-cqr-paper-default": Case("mqn-cqr", (("penalty", "paper"),)),
     # the same with bf16 matmuls (fp32 accumulation): does reduced precision pay here?
     "mqn-cqr-cql-fast-bf16": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8),
@@ -252,7 +262,9 @@ def bench_case(name: str, case: Case, scan_steps: int | None = None, repeats: in
     full_set = update_flops(algo, flops_config, one, head, jax.random.PRNGKey(0))
     loop = by_fraction_flops(config)
     flops = None if full_set is None or loop is None else full_set + loop
-    chunk = make_train_chunk(algo, config, scan_steps, seeds)
+    mesh = batch_mesh(case.batch_devices, config.batch_size)
+    state, data = replicated((state, data), mesh)
+    chunk = make_train_chunk(algo, config, scan_steps, seeds, mesh)
     key = jax.random.split(jax.random.PRNGKey(1), case.seeds) if seeds else jax.random.PRNGKey(1)
     compiled = chunk.lower(state, data, key).compile()
     state, metrics = chunk(state, data, key)  # warm-up
@@ -272,7 +284,8 @@ def bench_case(name: str, case: Case, scan_steps: int | None = None, repeats: in
     if memory is not None:
         peak_mb = (memory.argument_size_in_bytes + memory.output_size_in_bytes
                    + memory.temp_size_in_bytes) / 2**20
-    return {"name": name, "algo": algo.name, "seeds": case.seeds, "updates_per_s": ups,
+    return {"name": name, "algo": algo.name, "seeds": case.seeds,
+            "batch_devices": case.batch_devices, "updates_per_s": ups,
             "gflop_per_update": gflop,
             "gflop_full_set": None if full_set is None else full_set / 1e9,
             "achieved_gflops": None if gflop is None else gflop * ups,

@@ -18,13 +18,23 @@ import jax.numpy as jnp
 
 
 def split_blocks(blocks: int, tree):
-    """Leading batch axis [B, ...] -> [blocks, B / blocks, ...], leaf by leaf."""
-    return jax.tree.map(lambda x: x.reshape((blocks, x.shape[0] // blocks) + x.shape[1:]), tree)
+    """Leading batch axis [B, ...] -> [blocks, B / blocks, ...], leaf by leaf.
+
+    Block j holds states j, j + blocks, j + 2 blocks, ...: strided, so that a batch split
+    into contiguous parts across devices (`RunArgs.batch_devices`) splits
+    every block the same way, and each device scans over its own share of every block.
+    """
+    return jax.tree.map(lambda x: jnp.swapaxes(
+        x.reshape((x.shape[0] // blocks, blocks) + x.shape[1:]), 0, 1), tree)
 
 
-def _merge(tree):
-    """[blocks, b, ...] -> [blocks * b, ...], leaf by leaf."""
-    return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), tree)
+def merge_blocks(tree, axis: int = 0):
+    """The inverse of :func:`split_blocks` on axes (axis, axis + 1): [..., blocks, b, ...] ->
+    [..., blocks * b, ...] in the batch's order, leaf by leaf."""
+    def merge(x):
+        x = jnp.swapaxes(x, axis, axis + 1)  # [..., b, blocks, ...]
+        return x.reshape(x.shape[:axis] + (-1,) + x.shape[axis + 2:])
+    return jax.tree.map(merge, tree)
 
 
 def _sum_blocks(tree):
@@ -77,7 +87,7 @@ def _block_sum_fwd(fn, blocks, params, inputs, data, shared):
     zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), value_aux) + (
         jax.tree.map(jnp.zeros_like, params),)
     (value, aux, d_params), d_inputs = jax.lax.scan(block, zeros, xs)
-    return (value, jax.lax.stop_gradient(aux)), (d_params, _merge(d_inputs))
+    return (value, jax.lax.stop_gradient(aux)), (d_params, merge_blocks(d_inputs))
 
 
 def _block_sum_bwd(fn, blocks, grads, cotangents):

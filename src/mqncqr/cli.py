@@ -85,7 +85,7 @@ def cmd_train(argv: list[str]) -> int:
     from mqncqr.algos import get_algorithm
     from mqncqr.algos.presets import PRESETS, apply_presets
     from mqncqr.tasks import get_task
-    from mqncqr.train import RunArgs, train, train_seeds
+    from mqncqr.train import RunArgs, request_cpu_devices, train, train_seeds
 
     if "--resume" in argv:
         return _resume(argv)
@@ -120,6 +120,7 @@ def cmd_train(argv: list[str]) -> int:
     run, config = parsed.run, parsed.config
     run.validate()
     config.validate()
+    request_cpu_devices(run.batch_devices)  # before JAX's first computation
     dataset = task.make_dataset(run.dataset_size or task.default_size, run.dataset_seed)
     risk = getattr(config, "risk", "neutral").replace(":", "")
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -174,7 +175,7 @@ def _print_summary(algo, config, run, summary, out) -> None:
 def _resume(argv: list[str]) -> int:
     """`train --resume --out DIR [--steps N] [--no-progress]`: continue with the saved config."""
     from mqncqr.tasks import get_task
-    from mqncqr.train import read_run_config, train_seeds
+    from mqncqr.train import read_run_config, request_cpu_devices, train_seeds
 
     parser = _Parser(prog="mqncqr train --resume", add_help=False)
     parser.add_argument("--resume", action="store_true")
@@ -202,6 +203,7 @@ def _resume(argv: list[str]) -> int:
     runs = [dataclasses.replace(r, steps=known.steps or r.steps,
                                 progress=r.progress and not known.no_progress)
             for _, _, r, _ in saved]
+    request_cpu_devices(runs[0].batch_devices)  # before JAX's first computation
     task = get_task(runs[0].dataset, runs[0].env, runs[0].stochastic)
     dataset = task.make_dataset(runs[0].dataset_size or task.default_size, runs[0].dataset_seed)
     _, summaries = train_seeds(algo, config, runs, dataset, task, dirs, resume=True)
@@ -227,6 +229,7 @@ def cmd_presets(argv: list[str]) -> int:
 def cmd_bench(argv: list[str]) -> int:
     from mqncqr import bench
     from mqncqr.io import write_json_atomic
+    from mqncqr.train import request_cpu_devices
 
     parser = _Parser(prog="mqncqr bench",
                                      description="Throughput of the training step.")
@@ -250,6 +253,7 @@ def cmd_bench(argv: list[str]) -> int:
         parent = Path(args.json).resolve().parent
         if not parent.is_dir() or not os.access(parent, os.W_OK):
             raise CliError(f"--json {args.json}: {parent} is not a writable directory")
+    request_cpu_devices(max(bench.CASES[name].batch_devices for name in args.cases))
     ceiling = bench.matmul_ceiling()
     print(f"fp32 matmul ceiling: {ceiling:.1f} GFLOP/s")
     # elementwise work is bound by memory traffic: in cache (4 MB) or main memory (256 MB)

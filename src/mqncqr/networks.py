@@ -15,7 +15,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from mqncqr.blocks import split_blocks
+from mqncqr.blocks import merge_blocks, split_blocks
 from mqncqr.fractions import Fractions
 
 ANCHORS = ("bottom", "median")
@@ -283,8 +283,7 @@ class Critic:
         block = jax.checkpoint(lambda xs: self._quantiles(
             params, xs[0], xs[1], xs[2] if per_item else tau, fractions.full))
         z = jax.lax.map(block, split_blocks(blocks, (obs, act) + ((tau,) if per_item else ())))
-        z = jnp.moveaxis(z, 0, 1)  # [E, blocks, B / blocks, ..., K]
-        return z.reshape((z.shape[0], lead[0]) + z.shape[3:])
+        return merge_blocks(jnp.moveaxis(z, 0, 1), axis=1)  # [E, blocks, B / blocks, ..., K]
 
     def _quantiles(self, params, obs, act, tau, full: bool):
         """`quantiles` on one block: obs and act of the same lead shape."""

@@ -74,6 +74,11 @@ class RunArgs:
     """Updates between checkpoints of the latest state (also saved at every evaluation)."""
     progress: bool = True
     """Show a progress bar."""
+    batch_devices: int = 1
+    """Split each minibatch across this many devices in one program (data parallel, SPMD):
+    the same update to float rounding. On a CPU, JAX is given that many CPU devices sharing
+    its cores, whose programs then run side by side: on 2 cores, 2 make the hopper-sized
+    MQN-CQR updates about 15% faster, and small networks slower (docs/performance.md)."""
 
     def validate(self) -> None:
         for name in ("steps", "scan_steps", "final_episodes", "checkpoint_every"):
@@ -89,14 +94,58 @@ class RunArgs:
                 raise ValueError(f"seeds must lie in [0, 2**32), got {seed}")
         if self.dataset_size is not None and self.dataset_size < 1:
             raise ValueError(f"--dataset-size must be positive, got {self.dataset_size}")
+        if self.batch_devices < 1:
+            raise ValueError(f"--batch-devices must be positive, got {self.batch_devices}")
 
 
-def make_train_chunk(algo: Algorithm, config, num_updates: int, num_seeds: int | None = None):
+def request_cpu_devices(count: int) -> None:
+    """Ask JAX for `count` CPU devices, for `batch_devices` on a CPU. Only possible before
+    JAX's first computation (the CLI calls it first thing); later, :func:`batch_mesh` says
+    how many there are."""
+    if count > 1 and jax.config.jax_num_cpu_devices < count:
+        try:
+            jax.config.update("jax_num_cpu_devices", count)
+        except RuntimeError:  # JAX already started: batch_mesh explains what to do
+            pass
+
+
+def batch_mesh(devices: int, batch_size: int) -> jax.sharding.Mesh | None:
+    """The 1-D mesh ("batch",) of the default backend's first `devices` devices that a
+    minibatch is split across (None for 1 device)."""
+    if devices == 1:
+        return None
+    if batch_size % devices:
+        raise ValueError(f"batch_size {batch_size} does not split across --batch-devices "
+                         f"{devices}: choose a divisor of it")
+    have = jax.devices()
+    if len(have) < devices:
+        raise ValueError(
+            f"--batch-devices {devices} needs {devices} {jax.default_backend()} devices but "
+            f"JAX has {len(have)}; on a CPU, set jax.config.update('jax_num_cpu_devices', "
+            f"{devices}) (or XLA_FLAGS=--xla_force_host_platform_device_count={devices}) "
+            "before JAX's first computation")
+    return jax.sharding.Mesh(np.array(have[:devices]), ("batch",),
+                             axis_types=(jax.sharding.AxisType.Auto,))
+
+
+def replicated(tree, mesh: jax.sharding.Mesh | None):
+    """`tree` on every device of `mesh` (on the default device without one)."""
+    if mesh is None:
+        return jax.device_put(tree)
+    return jax.device_put(tree, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+
+
+def make_train_chunk(algo: Algorithm, config, num_updates: int, num_seeds: int | None = None,
+                     mesh: jax.sharding.Mesh | None = None):
     """Compiled (state, data, key) -> (state, mean metrics) running `num_updates` updates.
 
     With `num_seeds`, state and key carry a leading seed axis and the whole scan is vmapped
-    over it; the dataset is shared.
+    over it; the dataset is shared. With a `mesh` (:func:`batch_mesh`), each minibatch is
+    split across its devices and XLA partitions the update (the parameters' gradients are
+    summed across them); give it state and data placed by :func:`replicated`.
     """
+    sharding = None if mesh is None else jax.sharding.NamedSharding(
+        mesh, jax.sharding.PartitionSpec("batch"))
 
     def chunk(state, data: Batch, key):
         size = data.rewards.shape[0]
@@ -105,6 +154,8 @@ def make_train_chunk(algo: Algorithm, config, num_updates: int, num_seeds: int |
             index_key, update_key = jax.random.split(step_key)
             index = jax.random.randint(index_key, (config.batch_size,), 0, size)  # [B]
             batch = jax.tree.map(lambda x: x[index], data)
+            if sharding is not None:  # the draw itself is the same on every device
+                batch = jax.lax.with_sharding_constraint(batch, sharding)
             return algo.update(config, state, batch, update_key)
 
         state, metrics = jax.lax.scan(body, state, jax.random.split(key, num_updates))
@@ -382,6 +433,7 @@ def train_seeds(algo: Algorithm, config, runs: list[RunArgs], dataset: Transitio
     config.validate()
     run = runs[0]
     multi = len(runs) > 1
+    mesh = batch_mesh(run.batch_devices, config.batch_size)
     fingerprint = dataset_fingerprint(dataset)
     if not resume:  # every seed's directory is checked before any is created
         for out in outs:
@@ -396,8 +448,8 @@ def train_seeds(algo: Algorithm, config, runs: list[RunArgs], dataset: Transitio
         if len({(h.loop["step"], h.loop["chunk"]) for h in hosts}) > 1:
             raise ValueError("the seeds' checkpoints are at different steps: "
                              + ", ".join(f"{h.out} at {h.loop['step']}" for h in hosts))
-    state = _stack(states) if multi else states[0]
-    data = jax.device_put(dataset.as_batch())
+    state = replicated(_stack(states) if multi else states[0], mesh)
+    data = replicated(dataset.as_batch(), mesh)
     policy_fn = jax.jit(lambda state, obs: algo.act(config, state, obs))
     env = task.make_env()
 
@@ -433,7 +485,8 @@ def train_seeds(algo: Algorithm, config, runs: list[RunArgs], dataset: Transitio
                         f"with: mqncqr train --resume --out {where}")
                 n = min(run.scan_steps, run.steps - done)
                 if n not in chunks:
-                    chunks[n] = make_train_chunk(algo, config, n, len(runs) if multi else None)
+                    chunks[n] = make_train_chunk(algo, config, n, len(runs) if multi else None,
+                                                 mesh=mesh)
                 chunk_keys = [jax.random.fold_in(k, loop["chunk"]) for k in train_keys]
                 state, metrics = chunks[n](state, data,
                                            jnp.stack(chunk_keys) if multi else chunk_keys[0])

@@ -22,7 +22,7 @@ from mqncqr.algos.common import (
     target_entropy_of,
     temperature_step,
 )
-from mqncqr.blocks import block_sum, split_blocks
+from mqncqr.blocks import block_sum, merge_blocks, split_blocks
 from mqncqr.data.dataset import Batch
 from mqncqr.diagnostics import crossing_ratio, tail_means
 from mqncqr.fractions import SCHEMES, Fractions, fixed_fractions, sample_fractions
@@ -279,7 +279,7 @@ def penalty_values(config: MQNCQRConfig, critic: Critic, params, obs, ood_action
         values = jax.lax.map(lambda xs: critic.read_index(
             params, xs[0][:, None, :], xs[1], tau if shared else xs[2], index),
             blocked)  # [blocks, E, B/blocks, M]
-        return jnp.moveaxis(values, 0, 1).reshape(values.shape[1], batch, m)
+        return merge_blocks(jnp.moveaxis(values, 0, 1), axis=1)  # [E, B, M]
 
     def read(action):  # [B, m, A] -> [E, B, m]
         return critic.quantiles(params, obs[:, None, :], action, fractions)[..., index]

@@ -1,0 +1,109 @@
+"""`batch_devices`: each minibatch split across devices in one SPMD program gives the
+single-device updates (to float rounding), compiles once, and refuses what it cannot split.
+(conftest gives this process two CPU devices.)"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+from conftest import assert_one_line_error, run_cli
+from test_workflow import TINY, TINY_FLAGS, leaves
+
+from mqncqr import networks
+from mqncqr.algos import get_algorithm
+from mqncqr.tasks import get_task
+from mqncqr.train import RunArgs, batch_mesh, make_train_chunk, replicated
+
+UPDATES, CALLS = 4, 2
+
+
+def _train_chunks(algo_name: str, overrides: dict, devices: int, seeds: int | None = None):
+    """Two compiled calls of UPDATES updates from the same start: (state, metrics, chunk, the
+    compiled program's text)."""
+    algo = get_algorithm(algo_name)
+    task = get_task("two-paths")
+    config = dataclasses.replace(task.configure(algo.default_config()), **overrides)
+    dataset = task.make_dataset(500, 0)
+    init = lambda k: algo.init(config, dataset.obs_dim, dataset.act_dim, k)  # noqa: E731
+    if seeds:
+        keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+        state, train_keys = jax.vmap(init)(keys), jax.random.split(jax.random.PRNGKey(1), seeds)
+    else:
+        state, train_keys = init(jax.random.PRNGKey(0)), jax.random.PRNGKey(1)
+    mesh = batch_mesh(devices, config.batch_size)
+    state, data = replicated((state, dataset.as_batch()), mesh)
+    chunk = make_train_chunk(algo, config, UPDATES, seeds, mesh)
+    fold = jax.vmap(jax.random.fold_in, (0, None)) if seeds else jax.random.fold_in
+    text = chunk.lower(state, data, train_keys).compile().as_text()
+    for i in range(CALLS):
+        state, metrics = chunk(state, data, fold(train_keys, i))
+    return state, jax.device_get(metrics), chunk, text
+
+
+MQN_CQL = dict(TINY, penalty="cql")
+CASES = {
+    # the by-fraction penalty loop, its blocks and the blocked prediction and actor
+    "mqn-cqr-cql-blocked": ("mqn-cqr", dict(MQN_CQL, critic_batch_blocks=4,
+                                            penalty_batch_blocks=4), None),
+    # the released MQN's paper penalty read in the prediction's own blocked pass
+    "mqn-cqr-paper-blocked": ("mqn-cqr", dict(TINY, penalty="paper", anchor="bottom",
+                                              gap_weight="count", nonneg="relu",
+                                              critic_batch_blocks=4), None),
+    "mqn-cqr-cql-two-seeds": ("mqn-cqr", MQN_CQL, 2),
+    "cql": ("cql", dict(hidden=16, actor_hidden=16, batch_size=32, num_penalty_actions=2),
+            None),
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_a_batch_split_across_two_devices_gives_the_one_device_updates(name, monkeypatch):
+    monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)  # blocks of the tiny batch: 4 of 8
+    monkeypatch.setattr(networks, "BLOCK_MIN_ELEMENTS", 1)
+    algo_name, overrides, seeds = CASES[name]
+    one_state, one_metrics, _, one_text = _train_chunks(algo_name, overrides, 1, seeds)
+    two_state, two_metrics, chunk, two_text = _train_chunks(algo_name, overrides, 2, seeds)
+    assert chunk._cache_size() == 1  # the replicated state it returns is what it takes
+    # partitioned: each device's gradients are summed across the two
+    assert "all-reduce(" in two_text and "all-reduce(" not in one_text
+    assert next(iter(jax.tree.leaves(two_state))).sharding.device_set == set(jax.devices()[:2])
+    for a, b in zip(leaves(one_state), leaves(two_state), strict=True):
+        np.testing.assert_allclose(b, a, rtol=2e-4, atol=2e-5)
+    assert one_metrics.keys() == two_metrics.keys()
+    for key in one_metrics:
+        np.testing.assert_allclose(two_metrics[key], one_metrics[key], rtol=1e-3, atol=1e-4,
+                                   err_msg=key)
+    assert int(np.max(np.asarray(two_state.step))) == UPDATES * CALLS
+
+
+def test_batch_mesh_refuses_what_it_cannot_split():
+    assert batch_mesh(1, 32) is None
+    assert batch_mesh(2, 32).devices.shape == (2,)
+    with pytest.raises(ValueError, match="batch_size 33 does not split across --batch-devices 2"):
+        batch_mesh(2, 33)
+    with pytest.raises(ValueError, match="needs 3 cpu devices but JAX has 2.*jax_num_cpu_devices"):
+        batch_mesh(3, 33 * 2)
+    with pytest.raises(ValueError, match="--batch-devices must be positive"):
+        RunArgs(batch_devices=0).validate()
+
+
+def test_cli_trains_on_two_devices_and_records_it(tmp_path, capsys):
+    out = tmp_path / "two"
+    code, printed, err = run_cli(["train", "--dataset", "two-paths", "--dataset-size", "500",
+                                  "--steps", "20", "--scan-steps", "10", "--eval-every", "0",
+                                  "--final-episodes", "10", "--no-progress",
+                                  "--batch-devices", "2", *TINY_FLAGS, "--out", str(out)],
+                                 capsys)
+    assert code == 0, err
+    assert json.loads((out / "config.json").read_text())["run"]["batch_devices"] == 2
+    assert json.loads((out / "summary.json").read_text())["steps"] == 20
+    code, _, err = run_cli(["train", "--resume", "--out", str(out), "--steps", "30"], capsys)
+    assert code == 0, err
+    assert json.loads((out / "summary.json").read_text())["steps"] == 30
+    code, _, err = run_cli(["train", "--steps", "10", "--batch-devices", "4", *TINY_FLAGS,
+                            "--out", str(tmp_path / "four")], capsys)
+    assert_one_line_error(code, err, "--batch-devices 4 needs 4 cpu devices")
+    assert not (tmp_path / "four").exists()
