@@ -69,6 +69,10 @@ def test_a_batch_split_across_two_devices_gives_the_one_device_updates(name, mon
     assert chunk._cache_size() == 1  # the replicated state it returns is what it takes
     # partitioned: each device's gradients are summed across the two
     assert "all-reduce(" in two_text and "all-reduce(" not in one_text
+    if algo_name == "mqn-cqr":  # the blocked passes run per device, one sum at the end each
+        summed_once = [line for line in two_text.splitlines()
+                       if "all-reduce(" in line and "shard_map/psum" in line]
+        assert summed_once, "no blocked pass ran per device"
     assert next(iter(jax.tree.leaves(two_state))).sharding.device_set == set(jax.devices()[:2])
     for a, b in zip(leaves(one_state), leaves(two_state), strict=True):
         np.testing.assert_allclose(b, a, rtol=2e-4, atol=2e-5)

@@ -11,10 +11,50 @@ inside its by-fraction loop: `networks.Critic.read_index_reduced`.)
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import functools
 
 import jax
 import jax.numpy as jnp
+from jax.sharding import PartitionSpec
+
+# the mesh a minibatch is split across while the training step is traced (`batch_split`)
+_BATCH_MESH = contextvars.ContextVar("mqncqr_batch_mesh", default=None)
+
+
+@contextlib.contextmanager
+def batch_split(mesh):
+    """While tracing inside it, :func:`block_sum` runs on each device's share of a batch
+    split across `mesh`'s "batch" axis (None: one device), with one sum across devices at the
+    end: left to XLA's partitioner, its scan would sum the gradients across devices at every
+    block, and each such sum makes the faster device wait."""
+    token = _BATCH_MESH.set(mesh)
+    try:
+        yield
+    finally:
+        _BATCH_MESH.reset(token)
+
+
+def per_device(local, replicated, batched, blocks: int):
+    """local(replicated, batched) -> (summed, stacked), on each device's rows of `batched`
+    (leading batch axis) under :func:`batch_split`: `summed` is then summed across the
+    devices, `stacked` is put back in the batch's order. Without a mesh, or when the batch
+    does not split into devices x blocks evenly, it is local on the whole batch."""
+    mesh = _BATCH_MESH.get()
+    if mesh is None:
+        return local(replicated, batched)
+    rows = jax.tree.leaves(batched)[0].shape[0]
+    if rows % (mesh.devices.size * blocks):
+        return local(replicated, batched)
+
+    def on_device(replicated, batched):
+        summed, stacked = local(replicated, batched)
+        return jax.lax.psum(summed, "batch"), stacked
+
+    return jax.shard_map(on_device, mesh=mesh, in_specs=(PartitionSpec(), PartitionSpec("batch")),
+                         out_specs=(PartitionSpec(), PartitionSpec("batch")),
+                         check_vma=False)(replicated, batched)
 
 
 def split_blocks(blocks: int, tree):
@@ -66,28 +106,40 @@ def block_sum(fn, blocks: int, params, inputs, data, shared=()):
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
 def _block_sum(fn, blocks, params, inputs, data, shared):
-    value, aux = jax.lax.map(lambda xs: fn(params, xs[0], xs[1], shared),
-                             split_blocks(blocks, (inputs, data)))
-    return jnp.sum(value), jax.lax.stop_gradient(_sum_blocks(aux))
+    def local(replicated, batched):
+        params, shared = replicated
+        value, aux = jax.lax.map(lambda xs: fn(params, xs[0], xs[1], shared),
+                                 split_blocks(blocks, batched))
+        return (jnp.sum(value), _sum_blocks(aux)), ()
+
+    (value, aux), _ = per_device(local, (params, shared), (inputs, data), blocks)
+    return value, jax.lax.stop_gradient(aux)
 
 
 def _block_sum_fwd(fn, blocks, params, inputs, data, shared):
     value_and_grad = jax.value_and_grad(fn, argnums=(0, 1), has_aux=True)
 
-    def block(carry, xs):
-        value, aux, d_params = carry
-        (v, a), (g_params, g_inputs) = value_and_grad(params, xs[0], xs[1], shared)
-        carry = (value + v, jax.tree.map(jnp.add, aux, a),
-                 jax.tree.map(jnp.add, d_params, g_params))
-        return carry, g_inputs
+    def local(replicated, batched):
+        params, shared = replicated
 
-    xs = split_blocks(blocks, (inputs, data))
-    first = jax.tree.map(lambda x: x[0], xs)
-    value_aux = jax.eval_shape(lambda p, x: fn(p, x[0], x[1], shared), params, first)
-    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), value_aux) + (
-        jax.tree.map(jnp.zeros_like, params),)
-    (value, aux, d_params), d_inputs = jax.lax.scan(block, zeros, xs)
-    return (value, jax.lax.stop_gradient(aux)), (d_params, merge_blocks(d_inputs))
+        def block(carry, xs):
+            value, aux, d_params = carry
+            (v, a), (g_params, g_inputs) = value_and_grad(params, xs[0], xs[1], shared)
+            carry = (value + v, jax.tree.map(jnp.add, aux, a),
+                     jax.tree.map(jnp.add, d_params, g_params))
+            return carry, g_inputs
+
+        xs = split_blocks(blocks, batched)
+        first = jax.tree.map(lambda x: x[0], xs)
+        value_aux = jax.eval_shape(lambda p, x: fn(p, x[0], x[1], shared), params, first)
+        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), value_aux) + (
+            jax.tree.map(jnp.zeros_like, params),)
+        summed, d_inputs = jax.lax.scan(block, zeros, xs)
+        return summed, merge_blocks(d_inputs)
+
+    (value, aux, d_params), d_inputs = per_device(local, (params, shared), (inputs, data),
+                                                  blocks)
+    return (value, jax.lax.stop_gradient(aux)), (d_params, d_inputs)
 
 
 def _block_sum_bwd(fn, blocks, grads, cotangents):

@@ -15,7 +15,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from mqncqr.blocks import merge_blocks, split_blocks
+from mqncqr.blocks import merge_blocks, per_device, split_blocks
 from mqncqr.fractions import Fractions
 
 ANCHORS = ("bottom", "median")
@@ -546,13 +546,32 @@ def _reduced_read_with_gradient(parts: _ColumnParts, params, obs, act, tau, weig
     return total, grads
 
 
+def _reduced_read_per_device(read, parts, params, obs, act, tau, weights, data):
+    """`read` on each device's states when the batch is split across devices
+    (`blocks.per_device`): its outputs are sums over states."""
+    shared = tau.shape[0] == 1  # one set for every state: every device reads it whole
+
+    def local(replicated, batched):
+        params, *fractions = replicated
+        obs, act, data, *per_state = batched
+        tau, weights = fractions if shared else per_state
+        return read(parts, params, obs, act, tau, weights, data), ()
+
+    fractions = (tau, weights)
+    summed, _ = per_device(local, (params, *(fractions if shared else ())),
+                           (obs, act, data, *(() if shared else fractions)), parts.blocks)
+    return summed
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
 def _reduced_read(parts, params, obs, act, tau, weights, data):
-    return _reduced_read_value(parts, params, obs, act, tau, weights, data)
+    return _reduced_read_per_device(_reduced_read_value, parts, params, obs, act, tau, weights,
+                                    data)
 
 
 def _reduced_read_fwd(parts, params, obs, act, tau, weights, data):
-    return _reduced_read_with_gradient(parts, params, obs, act, tau, weights, data)
+    return _reduced_read_per_device(_reduced_read_with_gradient, parts, params, obs, act, tau,
+                                    weights, data)
 
 
 def _reduced_read_bwd(parts, grads, cotangent):

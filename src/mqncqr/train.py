@@ -24,6 +24,7 @@ import numpy as np
 from flax import serialization
 
 from mqncqr.algos import Algorithm
+from mqncqr.blocks import batch_split
 from mqncqr.data.dataset import Batch, TransitionDataset
 from mqncqr.evaluate import EVAL_KEYS, evaluate
 from mqncqr.io import read_json, write_bytes_atomic, write_json_atomic
@@ -158,7 +159,8 @@ def make_train_chunk(algo: Algorithm, config, num_updates: int, num_seeds: int |
                 batch = jax.lax.with_sharding_constraint(batch, sharding)
             return algo.update(config, state, batch, update_key)
 
-        state, metrics = jax.lax.scan(body, state, jax.random.split(key, num_updates))
+        with batch_split(mesh):  # blocked passes: one sum across devices each
+            state, metrics = jax.lax.scan(body, state, jax.random.split(key, num_updates))
         return state, jax.tree.map(jnp.mean, metrics)
 
     if num_seeds is not None:
