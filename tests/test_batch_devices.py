@@ -95,6 +95,7 @@ def test_batch_mesh_refuses_what_it_cannot_split():
 
 
 def test_cli_trains_on_two_devices_and_records_it(tmp_path, capsys):
+    assert len(jax.devices()) == 2  # JAX started with conftest's two: fixed from here on
     out = tmp_path / "two"
     code, printed, err = run_cli(["train", "--dataset", "two-paths", "--dataset-size", "500",
                                   "--steps", "20", "--scan-steps", "10", "--eval-every", "0",

@@ -1,5 +1,6 @@
 """CLI contract: errors are one line on stderr, exit 2, no traceback, nothing overwritten."""
 
+import dataclasses
 import json
 
 import pytest
@@ -56,6 +57,18 @@ def test_presets_lists_released_and_paper_tasks(capsys):
 def test_bench_rejects_unknown_case(capsys):
     code, _, err = run_cli(["bench", "--cases", "nope"], capsys)
     assert code == 2 and "unknown bench case" in err and "Traceback" not in err
+
+
+def test_bench_refuses_a_case_needing_more_devices_than_jax_has(capsys, monkeypatch):
+    import jax
+
+    from mqncqr import bench
+
+    have = len(jax.devices())  # JAX started: its device count is fixed from here on
+    wide = dataclasses.replace(bench.CASES["sac"], batch_devices=2 * have)
+    monkeypatch.setitem(bench.CASES, "sac-wide", wide)
+    code, _, err = run_cli(["bench", "--cases", "sac", "sac-wide"], capsys)
+    assert_one_line_error(code, err, "['sac-wide']", f"{have} cpu device(s)")
 
 
 @pytest.mark.parametrize("presets, risk", [

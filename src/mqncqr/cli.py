@@ -227,6 +227,8 @@ def cmd_presets(argv: list[str]) -> int:
 
 
 def cmd_bench(argv: list[str]) -> int:
+    import jax
+
     from mqncqr import bench
     from mqncqr.io import write_json_atomic
     from mqncqr.train import request_cpu_devices
@@ -254,6 +256,15 @@ def cmd_bench(argv: list[str]) -> int:
         if not parent.is_dir() or not os.access(parent, os.W_OK):
             raise CliError(f"--json {args.json}: {parent} is not a writable directory")
     request_cpu_devices(max(bench.CASES[name].batch_devices for name in args.cases))
+    have = len(jax.devices())
+    split = [c for c in args.cases if bench.CASES[c].batch_devices > have]
+    if split and "--cases" in argv:
+        raise CliError(f"case(s) {split} split the batch across more devices than the "
+                       f"{have} {jax.default_backend()} device(s) JAX has")
+    if split:  # the default list on an accelerator: the -2dev cases are for CPUs
+        print(f"skipping {', '.join(split)}: more devices than the {have} "
+              f"{jax.default_backend()} device(s) here")
+        args.cases = [c for c in args.cases if c not in split]
     ceiling = bench.matmul_ceiling()
     print(f"fp32 matmul ceiling: {ceiling:.1f} GFLOP/s")
     # elementwise work is bound by memory traffic: in cache (4 MB) or main memory (256 MB)
