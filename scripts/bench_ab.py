@@ -33,23 +33,21 @@ def program(case: bench.Case):
     algo, config, state, data = bench.setup(case)
     seeds = case.seeds if case.seeds > 1 else None
     key = jax.random.split(jax.random.PRNGKey(1), seeds) if seeds else jax.random.PRNGKey(1)
-    args = (state, data, key)
-    if getattr(case, "batch_devices", 1) > 1:  # (scripts/commit_ab.py runs older trees too)
+    args, split = (state, data, key), ()
+    if getattr(case, "batch_devices", 1) > 1:  # imported here: commit_ab.py runs older trees
         from mqncqr.train import batch_mesh, replicated
 
-        mesh = batch_mesh(case.batch_devices, config.batch_size)
-        args = (*replicated((state, data), mesh), key)
-        chunk = make_train_chunk(algo, config, case.scan_steps, seeds, mesh)
-    else:
-        chunk = make_train_chunk(algo, config, case.scan_steps, seeds)
+        split = (batch_mesh(case.batch_devices, config.batch_size),)
+        args = (*replicated((state, data), split[0]), key)
+    chunk = make_train_chunk(algo, config, case.scan_steps, seeds, *split)
     return chunk.lower(*args).compile(), args, case.scan_steps * case.seeds
 
 
 def run(case_name: str, field: str, values: list, calls: int) -> dict:
     case = bench.CASES[case_name]
-    programs = {}
-    from mqncqr.train import request_cpu_devices
+    from mqncqr.train import request_cpu_devices  # here: older trees lack it (commit_ab.py)
 
+    programs = {}
     request_cpu_devices(max(values) if field == "batch_devices" else case.batch_devices)
     for value in values:
         fn, args, steps = program(dataclasses.replace(case, batch_devices=value) if field ==

@@ -25,10 +25,12 @@ _BATCH_MESH = contextvars.ContextVar("mqncqr_batch_mesh", default=None)
 
 @contextlib.contextmanager
 def batch_split(mesh):
-    """While tracing inside it, :func:`block_sum` runs on each device's share of a batch
-    split across `mesh`'s "batch" axis (None: one device), with one sum across devices at the
-    end: left to XLA's partitioner, its scan would sum the gradients across devices at every
-    block, and each such sum makes the faster device wait."""
+    """While tracing inside it, the blocked passes (:func:`block_sum`, the by-fraction
+    penalty's `networks.Critic.read_index_reduced`) run on each device's share of a batch
+    split across `mesh`'s "batch" axis (None: one device), through :func:`per_device`, with
+    one sum across devices at the end: left to XLA's partitioner, their scans would sum the
+    gradients across devices at every block, and each such sum makes the faster device
+    wait."""
     token = _BATCH_MESH.set(mesh)
     try:
         yield

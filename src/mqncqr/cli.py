@@ -258,7 +258,7 @@ def cmd_bench(argv: list[str]) -> int:
     request_cpu_devices(max(bench.CASES[name].batch_devices for name in args.cases))
     have = len(jax.devices())
     split = [c for c in args.cases if bench.CASES[c].batch_devices > have]
-    if split and "--cases" in argv:
+    if split and args.cases != list(bench.DEFAULT_CASES):  # named by the user
         raise CliError(f"case(s) {split} split the batch across more devices than the "
                        f"{have} {jax.default_backend()} device(s) JAX has")
     if split:  # the default list on an accelerator: the -2dev cases are for CPUs

@@ -283,7 +283,8 @@ class Critic:
         block = jax.checkpoint(lambda xs: self._quantiles(
             params, xs[0], xs[1], xs[2] if per_item else tau, fractions.full))
         z = jax.lax.map(block, split_blocks(blocks, (obs, act) + ((tau,) if per_item else ())))
-        return merge_blocks(jnp.moveaxis(z, 0, 1), axis=1)  # [E, blocks, B / blocks, ..., K]
+        z = jnp.moveaxis(z, 0, 1)  # [E, blocks, B / blocks, ..., K]
+        return merge_blocks(z, axis=1)  # [E, B, ..., K]
 
     def _quantiles(self, params, obs, act, tau, full: bool):
         """`quantiles` on one block: obs and act of the same lead shape."""

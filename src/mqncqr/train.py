@@ -79,7 +79,8 @@ class RunArgs:
     """Split each minibatch across this many devices in one program (data parallel, SPMD):
     the same update to float rounding. On a CPU, JAX is given that many CPU devices sharing
     its cores, whose programs then run side by side: on 2 cores, 2 make the hopper-sized
-    MQN-CQR updates about 15% faster, and small networks slower (docs/performance.md)."""
+    MQN-CQR updates about a third faster, and SAC-sized ones about a quarter slower
+    (docs/performance.md)."""
 
     def validate(self) -> None:
         for name in ("steps", "scan_steps", "final_episodes", "checkpoint_every"):
