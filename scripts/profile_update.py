@@ -9,7 +9,7 @@ warm-up. The sum of the parts is compared with the whole fused update.
 The by-fraction penalty (the default) is a loop whose length depends on the drawn index k,
 so it is timed at three indices, next to the whole-set penalty it replaces. XLA counts a
 loop body once: its GFLOP are those of the whole-set penalty plus the loop's difference at
-that index (`bench.by_fraction_flops` with V = k + 1). The prediction and the actor's risk
+that index (`cost.by_fraction_flops` with V = k + 1). The prediction and the actor's risk
 are profiled on the whole batch at once, where XLA's count is the work done; the update
 computes them block by block (`critic_batch_blocks`), which `scripts/trace_update.py`
 measures in the update's own program.
@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mqncqr import bench
+from mqncqr import bench, cost
 from mqncqr.algos import get_algorithm
 from mqncqr.algos.common import cql_penalty_actions
 from mqncqr.algos.mqn_cqr import penalty_fraction, penalty_gaps
@@ -44,8 +44,8 @@ WHOLE_SET = "cql penalty incl. data term, whole set (forward + backward)"
 def _measure(fn, args, repeats):
     jitted = jax.jit(fn)
     lowered = jitted.lower(*args)
-    cost = lowered.cost_analysis()
-    cost = cost[0] if isinstance(cost, list | tuple) else cost
+    analysis = lowered.cost_analysis()
+    analysis = analysis[0] if isinstance(analysis, list | tuple) else analysis
     compiled = lowered.compile()
     jax.block_until_ready(compiled(*args))
     start = time.perf_counter()
@@ -55,9 +55,10 @@ def _measure(fn, args, repeats):
     seconds = (time.perf_counter() - start) / repeats
     memory = compiled.memory_analysis()
     temp = None if memory is None else memory.temp_size_in_bytes / 2**20
-    return {"gflop": cost.get("flops", 0) / 1e9, "gbytes": cost.get("bytes accessed", 0) / 1e9,
+    return {"gflop": analysis.get("flops", 0) / 1e9,
+            "gbytes": analysis.get("bytes accessed", 0) / 1e9,
             "seconds": seconds, "temp_mb": temp,
-            "gflops_per_s": cost.get("flops", 0) / 1e9 / seconds}
+            "gflops_per_s": analysis.get("flops", 0) / 1e9 / seconds}
 
 
 def profile(case_name: str, repeats: int) -> dict:
@@ -132,7 +133,7 @@ def profile(case_name: str, repeats: int) -> dict:
     results = {name: _measure(fn, args, repeats) for name, (fn, args) in parts.items()}
     for name, visited in loop_at.items():  # XLA counted the loop bodies once
         n_set = config.n_quantiles if config.gap_weight == "count" else config.grid_size
-        column = bench.penalty_column_flops(config) / 1e9
+        column = cost.penalty_column_flops(config) / 1e9
         results[name]["gflop"] = results[WHOLE_SET]["gflop"] + column * 3 * (visited - n_set)
         results[name]["gflops_per_s"] = results[name]["gflop"] / results[name]["seconds"]
         results[name]["fractions_visited"] = visited

@@ -39,6 +39,19 @@ for _name, _value in _CACHE_SETTINGS.items():
 jax.config.update("jax_num_cpu_devices", 2)
 os.environ["JAX_NUM_CPU_DEVICES"] = "2"  # and in the processes a test starts (the same cache)
 
+
+
+@pytest.fixture(autouse=True)
+def _one_core_per_worker(monkeypatch):
+    """`--batch-devices auto` sees one usable core: the suite's two workers take one core
+    each, and splitting a worker's batch across both would make the workers compete (the
+    two-paths tests, whose update auto splits, took minutes longer so). The tests of auto
+    itself patch it back."""
+    from mqncqr import train
+
+    monkeypatch.setattr(train, "usable_cores", lambda: 1)
+
+
 HIDDEN, EMBED = 16, 8
 OBS_DIM, ACT_DIM = 3, 2
 

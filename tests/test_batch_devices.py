@@ -13,10 +13,11 @@ import pytest
 from conftest import assert_one_line_error, run_cli
 from test_workflow import TINY, TINY_FLAGS, leaves
 
-from mqncqr import networks
+from mqncqr import cost, networks
+from mqncqr import train as train_module
 from mqncqr.algos import get_algorithm
 from mqncqr.tasks import get_task
-from mqncqr.train import RunArgs, batch_mesh, make_train_chunk, replicated
+from mqncqr.train import RunArgs, auto_batch_devices, batch_mesh, make_train_chunk, replicated
 
 UPDATES, CALLS = 4, 2
 
@@ -90,8 +91,31 @@ def test_batch_mesh_refuses_what_it_cannot_split():
         batch_mesh(2, 33)
     with pytest.raises(ValueError, match="needs 3 cpu devices but JAX has 2.*jax_num_cpu_devices"):
         batch_mesh(3, 33 * 2)
-    with pytest.raises(ValueError, match="--batch-devices must be positive"):
-        RunArgs(batch_devices=0).validate()
+    for bad in (0, "two", 1.5):
+        with pytest.raises(ValueError, match="--batch-devices must be a positive integer or auto"):
+            RunArgs(batch_devices=bad).validate()
+
+
+def test_auto_splits_the_algorithms_that_gain_from_their_size_on(monkeypatch):
+    monkeypatch.setattr(train_module, "usable_cores", lambda: 2)  # conftest's 1 undone
+    task = get_task("two-paths")
+    mqn = get_algorithm("mqn-cqr")
+    config = dataclasses.replace(task.configure(mqn.default_config()), **TINY)
+    dims = (task.make_dataset(64, 0).obs_dim, task.make_dataset(64, 0).act_dim)
+    state = mqn.init(config, *dims, jax.random.PRNGKey(0))  # arrays, not shapes
+    batch = jax.tree.map(lambda x: x[: config.batch_size], task.make_dataset(64, 0).as_batch())
+    gflop = cost.expected_update_flops(mqn, config, state, batch)[1] / 1e9
+    assert 0 < gflop < mqn.split_batch_from_gflop  # the tiny update is not split by default
+    assert auto_batch_devices(mqn, config, *dims) == 1
+    at = lambda threshold: dataclasses.replace(mqn, split_batch_from_gflop=threshold)  # noqa: E731
+    assert auto_batch_devices(at(0.99 * gflop), config, *dims) == 2
+    assert auto_batch_devices(at(1.01 * gflop), config, *dims) == 1
+    assert auto_batch_devices(at(None), config, *dims) == 1
+    assert auto_batch_devices(at(0.0), dataclasses.replace(config, batch_size=33), *dims) == 1
+    for name in ("cql", "oraac", "bc"):  # measured not to gain
+        assert get_algorithm(name).split_batch_from_gflop is None
+    monkeypatch.setattr(train_module, "usable_cores", lambda: 1)
+    assert auto_batch_devices(at(0.0), config, *dims) == 1
 
 
 def test_cli_trains_on_two_devices_and_records_it(tmp_path, capsys):
@@ -104,6 +128,7 @@ def test_cli_trains_on_two_devices_and_records_it(tmp_path, capsys):
                                  capsys)
     assert code == 0, err
     assert json.loads((out / "config.json").read_text())["run"]["batch_devices"] == 2
+    assert json.loads((out / "config.json").read_text())["jax"]["batch_devices"] == 2
     assert json.loads((out / "summary.json").read_text())["steps"] == 20
     code, _, err = run_cli(["train", "--resume", "--out", str(out), "--steps", "30"], capsys)
     assert code == 0, err
@@ -112,3 +137,28 @@ def test_cli_trains_on_two_devices_and_records_it(tmp_path, capsys):
                             "--out", str(tmp_path / "four")], capsys)
     assert_one_line_error(code, err, "--batch-devices 4 needs 4 cpu devices")
     assert not (tmp_path / "four").exists()
+
+
+def test_cli_auto_records_what_it_chose(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(train_module, "usable_cores", lambda: 2)  # conftest's 1 undone
+    out = tmp_path / "auto"
+    flags = ["train", "--dataset", "two-paths", "--dataset-size", "500", "--steps", "10",
+             "--scan-steps", "10", "--eval-every", "0", "--final-episodes", "10",
+             "--no-progress", *TINY_FLAGS]
+    code, printed, err = run_cli([*flags, "--out", str(out)], capsys)  # the default: auto
+    assert code == 0, err
+    assert "updates/s)" in printed and "split across" not in printed
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["run"]["batch_devices"] == "auto"
+    assert saved["jax"]["batch_devices"] == 1  # the tiny update is below the size that gains
+    assert json.loads((out / "summary.json").read_text())["batch_devices"] == 1
+    from mqncqr import algos
+
+    lowered = dataclasses.replace(algos.ALGORITHMS["mqn-cqr"], split_batch_from_gflop=0.0)
+    monkeypatch.setitem(algos.ALGORITHMS, "mqn-cqr", lowered)
+    code, printed, err = run_cli([*flags, "--batch-devices", "auto", "--out",
+                                  str(tmp_path / "two")], capsys)
+    assert code == 0, err
+    assert "each minibatch split across 2 devices" in printed
+    assert json.loads((tmp_path / "two" / "config.json").read_text())["jax"][
+        "batch_devices"] == 2

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from mqncqr import bench
+from mqncqr import bench, cost
 
 
 def test_update_flops_counts_one_update_exactly():
@@ -18,7 +18,7 @@ def test_update_flops_counts_one_update_exactly():
     b, k, m = 64, 48, 32
     algo = types.SimpleNamespace(update=lambda config, state, batch, key: (
         state, {"out": jnp.sum(batch @ state)}))
-    flops = bench.update_flops(algo, None, jnp.ones((k, m)), jnp.ones((b, k)),
+    flops = cost.update_flops(algo, None, jnp.ones((k, m)), jnp.ones((b, k)),
                                jax.random.PRNGKey(0))
     assert 2 * b * k * m <= flops <= 2 * b * k * m + 2 * b * m  # plus the sum
 
@@ -67,21 +67,21 @@ def test_by_fraction_flops_matches_the_third_layer_of_the_full_set_program():
     fractions, index = mqn_cqr.penalty_fraction(config, jax.random.PRNGKey(2), pred, (8, 6))
     grad = jax.grad(lambda p: jnp.sum(mqn_cqr.penalty_values(
         config, critic, p, obs, ood, fractions, index)))
-    cost = jax.jit(grad).lower(params).cost_analysis()
-    cost = cost[0] if isinstance(cost, list | tuple) else cost
+    analysis = jax.jit(grad).lower(params).cost_analysis()
+    analysis = analysis[0] if isinstance(analysis, list | tuple) else analysis
     column = 2 * 2 * 8 * 6 * 128**2  # what by_fraction_flops charges per fraction
-    assert 3 * 8 * column <= cost["flops"] <= 1.5 * 3 * 8 * column
+    assert 3 * 8 * column <= analysis["flops"] <= 1.5 * 3 * 8 * column
     on = dataclasses.replace(config, penalty_by_fraction=True)
-    assert bench.by_fraction_flops(config) == 0.0
-    assert bench.by_fraction_flops(on) == column * 3 * (4.5 - 8)
+    assert cost.by_fraction_flops(config) == 0.0
+    assert cost.by_fraction_flops(on) == column * 3 * (4.5 - 8)
     width = dataclasses.replace(on, anchor="median", gap_weight="width", grid_size=8)
-    assert bench.by_fraction_flops(width) == 0.0
-    assert bench.by_fraction_flops(dataclasses.replace(on, anchor="median")) is None
+    assert cost.by_fraction_flops(width) == 0.0
+    assert cost.by_fraction_flops(dataclasses.replace(on, anchor="median")) is None
     # the `paper` penalty under `count` is read in the prediction's pass: no loop to count
     paper = dataclasses.replace(on, penalty="paper")
-    assert bench.by_fraction_flops(paper) == 0.0
+    assert cost.by_fraction_flops(paper) == 0.0
     looped = dataclasses.replace(paper, penalty_in_prediction=False)
-    assert bench.by_fraction_flops(looped) == column / 6 * 3 * (4.5 - 8)  # 1 action, not 6
+    assert cost.by_fraction_flops(looped) == column / 6 * 3 * (4.5 - 8)  # 1 action, not 6
 
 
 def test_the_by_fraction_gaps_run_three_third_layer_passes_per_fraction():
@@ -101,10 +101,10 @@ def test_the_by_fraction_gaps_run_three_third_layer_passes_per_fraction():
     fractions, index = mqn_cqr.penalty_fraction(config, jax.random.PRNGKey(2), pred, (8, 6))
     grad = jax.grad(lambda p: jnp.sum(mqn_cqr.penalty_gaps(
         config, critic, p, obs, ood, log_q, fractions, index, jnp.zeros((2, 8, 4)))))
-    cost = jax.jit(grad).lower(params).compile().cost_analysis()
-    cost = cost[0] if isinstance(cost, list | tuple) else cost
+    analysis = jax.jit(grad).lower(params).compile().cost_analysis()
+    analysis = analysis[0] if isinstance(analysis, list | tuple) else analysis
     column = 2 * 2 * 8 * 6 * 512**2
-    assert 3 * column <= cost["flops"] <= 3.5 * column
+    assert 3 * column <= analysis["flops"] <= 3.5 * column
 
 
 def test_compiled_ms_runs_one_warm_up_then_repeats_times_rounds_calls():

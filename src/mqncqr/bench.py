@@ -13,7 +13,7 @@ every seed (seed-updates per second).
 The by-fraction penalty of an MQN (`penalty_by_fraction`) is a `while_loop` whose trip count
 is drawn every update; XLA counts its body once. Such a case is counted on the equivalent
 full-set program (`gflop_full_set`) and `gflop_per_update` adds the expected difference of
-the loop's third-layer matmuls (:func:`by_fraction_flops`): the work actually run, on average.
+the loop's third-layer matmuls (`cost.by_fraction_flops`): the work actually run, on average.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mqncqr.algos import get_algorithm
-from mqncqr.algos.mqn_cqr import penalty_in_prediction
+from mqncqr.cost import expected_update_flops
 from mqncqr.data.dataset import Batch
 from mqncqr.train import batch_mesh, make_train_chunk, replicated
 
@@ -90,6 +90,9 @@ CASES = {
     # five seeds in one vmapped program (on a GPU, also try mqn-cqr-cql-5seeds)
     "mqn-cqr-paper-5seeds": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items()),
                                  seeds=5, scan_steps=4),
+    "mqn-cqr-paper-5seeds-2dev": Case("mqn-cqr", tuple(dict(RELEASED_MQN,
+                                                            penalty="paper").items()),
+                                      seeds=5, scan_steps=4, batch_devices=2),
     "mqn-cqr-cql-5seeds": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql").items()),
                                seeds=5, scan_steps=8),
     # for a GPU, where a loop of small kernels may lose to one large pass: -fast with its
@@ -191,44 +194,6 @@ def random_data(size: int, s: int = HOPPER["obs_dim"], a: int = HOPPER["act_dim"
         (rng.random(size) < 0.01).astype(np.float32)))
 
 
-def update_flops(algo, config, state, batch, key) -> float | None:
-    """FLOP of one update from XLA's cost analysis of the lowered (unoptimised) program."""
-    try:
-        lowered = jax.jit(lambda s, b, k: algo.update(config, s, b, k)).lower(state, batch, key)
-        cost = lowered.cost_analysis()
-        if isinstance(cost, list | tuple):
-            cost = cost[0]
-        return float(cost["flops"])
-    except Exception:  # cost analysis is best effort across backends
-        return None
-
-
-def penalty_column_flops(config) -> float:
-    """FLOP of one fraction's third-layer matmul over the penalty's actions, both critics."""
-    actions = 3 * config.num_penalty_actions if config.penalty == "cql" else 1
-    return 2 * 2 * config.batch_size * actions * config.hidden**2
-
-
-def by_fraction_flops(config) -> float | None:
-    """Expected FLOP the by-fraction penalty runs minus those of the full-set program it
-    replaces. The loop visits V of the set's N fractions and runs 3 third-layer matmul
-    passes on each (forward, two backward: `Critic.read_index_reduced` keeps the forward's
-    outputs) where the full set runs 3 on all N; the rest of the penalty is the same. 0 when
-    the loop is not used, None when V is not known in closed form (the median anchor under
-    `count`)."""
-    if (not getattr(config, "penalty_by_fraction", False) or config.critic != "mqn"
-            or config.penalty == "none" or penalty_in_prediction(config)):
-        return 0.0
-    column = penalty_column_flops(config)
-    if config.gap_weight == "width":  # tau_c and its grid: all G cells are needed
-        n_set = visited = config.grid_size
-    elif config.anchor == "bottom":  # index k uniform on 0..N-1 needs k + 1 fractions
-        n_set, visited = config.n_quantiles, (config.n_quantiles + 1) / 2
-    else:
-        return None
-    return column * 3 * (visited - n_set)
-
-
 def setup(case: Case, data_size: int = 100_000):
     """A case's algorithm, config, initial state (vmapped over its seeds when it has several)
     and random hopper-sized data on the device."""
@@ -250,18 +215,7 @@ def bench_case(name: str, case: Case, scan_steps: int | None = None, repeats: in
     seeds = case.seeds if case.seeds > 1 else None
     head = jax.tree.map(lambda x: x[: config.batch_size], data)
     one = jax.tree.map(lambda x: x[0], state) if seeds else state
-    # a lax.map / scan / while body is counted once by the cost analysis, so chunked and
-    # by-fraction penalties are counted on the equivalent full-set program (the chunks'
-    # recomputation is not counted; the by-fraction loop's difference is added below)
-    # (so are the critic's blocks of the batch, counted as the whole batch at once: the same
-    # work, since each block's gradient is computed with its value, nothing recomputed)
-    flops_config = config
-    if hasattr(config, "penalty_by_fraction"):
-        flops_config = dataclasses.replace(config, penalty_chunks=1, penalty_by_fraction=False,
-                                           critic_batch_blocks=1)
-    full_set = update_flops(algo, flops_config, one, head, jax.random.PRNGKey(0))
-    loop = by_fraction_flops(config)
-    flops = None if full_set is None or loop is None else full_set + loop
+    full_set, flops = expected_update_flops(algo, config, one, head)
     mesh = batch_mesh(case.batch_devices, config.batch_size)
     state, data = replicated((state, data), mesh)
     chunk = make_train_chunk(algo, config, scan_steps, seeds, mesh)

@@ -157,9 +157,11 @@ def _figures(out: Path) -> list[Path]:
 
 def _print_summary(algo, config, run, summary, out) -> None:
     final = summary["final"]
+    split = summary.get("batch_devices", 1)
     print(f"{algo.name} on {run.dataset} ({config.risk if hasattr(config, 'risk') else ''}), "
           f"{run.steps} updates in {summary['train_time_s']:.1f} s "
-          f"({summary['updates_per_s']:.0f} updates/s)")
+          f"({summary['updates_per_s']:.0f} updates/s"
+          + (f", each minibatch split across {split} devices)" if split > 1 else ")"))
     print(f"  {final['episodes']} episodes: mean {final['mean_return']:.3f}, "
           f"worst-0.1 {final['worst_0.1_return']:.3f}, "
           f"violation ratio {final['violation_ratio']:.3f}")
@@ -333,7 +335,7 @@ def cmd_plot(argv: list[str]) -> int:
 def cmd_compare(argv: list[str]) -> int:
     from mqncqr.algos import ALGORITHMS
     from mqncqr.compare import compare, results_markdown
-    from mqncqr.train import RunArgs
+    from mqncqr.train import RunArgs, request_cpu_devices
 
     parser = _Parser(
         prog="mqncqr compare",
@@ -351,6 +353,7 @@ def cmd_compare(argv: list[str]) -> int:
     parser.add_argument("--out", required=True, help="folder for the runs and the results")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
+    request_cpu_devices(RunArgs.batch_devices)  # the runs' default, before JAX starts
     results = compare(args.algos, args.dataset, args.risk, args.seeds, args.steps, args.out,
                       progress=not args.no_progress, log=lambda m: print(m, flush=True),
                       command=" ".join(["mqncqr", "compare", *argv]))

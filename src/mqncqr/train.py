@@ -17,6 +17,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -75,12 +76,13 @@ class RunArgs:
     """Updates between checkpoints of the latest state (also saved at every evaluation)."""
     progress: bool = True
     """Show a progress bar."""
-    batch_devices: int = 1
+    batch_devices: int | Literal["auto"] = "auto"
     """Split each minibatch across this many devices in one program (data parallel, SPMD):
     the same update to float rounding. On a CPU, JAX is given that many CPU devices sharing
     its cores, whose programs then run side by side: on 2 cores, 2 make the hopper-sized
     MQN-CQR updates about a third faster, and SAC-sized ones about a quarter slower
-    (docs/performance.md)."""
+    (docs/performance.md). auto: 2 on a CPU with 2 or more cores for the algorithms measured
+    to gain, from their update's size on (`auto_batch_devices`), else 1."""
 
     def validate(self) -> None:
         for name in ("steps", "scan_steps", "final_episodes", "checkpoint_every"):
@@ -96,19 +98,52 @@ class RunArgs:
                 raise ValueError(f"seeds must lie in [0, 2**32), got {seed}")
         if self.dataset_size is not None and self.dataset_size < 1:
             raise ValueError(f"--dataset-size must be positive, got {self.dataset_size}")
-        if self.batch_devices < 1:
-            raise ValueError(f"--batch-devices must be positive, got {self.batch_devices}")
+        if self.batch_devices != "auto" and (
+                not isinstance(self.batch_devices, int) or self.batch_devices < 1):
+            raise ValueError(f"--batch-devices must be a positive integer or auto, got "
+                             f"{self.batch_devices!r}")
 
 
-def request_cpu_devices(count: int) -> None:
-    """Ask JAX for `count` CPU devices, for `batch_devices` on a CPU. Only possible before
-    JAX's first computation (the CLI calls it first thing); later, :func:`batch_mesh` says
-    how many there are."""
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def request_cpu_devices(count: int | str) -> None:
+    """Ask JAX for `count` CPU devices (auto: 2 where there are 2 or more cores), for
+    `batch_devices` on a CPU. Only possible before JAX's first computation (the CLI calls it
+    first thing); later, :func:`batch_mesh` says how many there are."""
+    if count == "auto":
+        count = 2 if usable_cores() >= 2 else 1
     if count > 1 and jax.config.jax_num_cpu_devices < count:
         try:
             jax.config.update("jax_num_cpu_devices", count)
         except RuntimeError:  # JAX already started: batch_mesh explains what to do
             pass
+
+
+def auto_batch_devices(algo: Algorithm, config, obs_dim: int, act_dim: int) -> int:
+    """What `--batch-devices auto` means here: 2 on a CPU backend with 2 or more cores and 2
+    CPU devices, for an even batch, where one update costs at least the algorithm's
+    `split_batch_from_gflop` (XLA's count of the lowered update, traced on shapes alone);
+    else 1. Accelerators get 1: one GPU has nothing to split, and several are unmeasured."""
+    from mqncqr.cost import expected_update_flops
+
+    threshold = algo.split_batch_from_gflop
+    if (threshold is None or jax.default_backend() != "cpu" or usable_cores() < 2
+            or len(jax.devices()) < 2 or config.batch_size % 2):
+        return 1
+    state = jax.eval_shape(lambda key: algo.init(config, obs_dim, act_dim, key),
+                           jax.random.PRNGKey(0))
+    b = config.batch_size
+    batch = Batch(*(jax.ShapeDtypeStruct(shape, jnp.float32) for shape in (
+        (b, obs_dim), (b, act_dim), (b,), (b, obs_dim), (b,))))
+    full_set, flops = expected_update_flops(algo, config, state, batch)
+    flops = flops if flops is not None else full_set  # the median anchor: at most the full set
+    return 2 if flops is not None and flops >= threshold * 1e9 else 1
 
 
 def batch_mesh(devices: int, batch_size: int) -> jax.sharding.Mesh | None:
@@ -291,7 +326,8 @@ class _RunHost:
     """The host side of one run directory: its loop position, logs, checkpoints, best score."""
 
     def __init__(self, algo: Algorithm, config, run: RunArgs, dataset: TransitionDataset,
-                 out: Path, resume: bool, fingerprint: str, vmapped_seeds: tuple = ()):
+                 out: Path, resume: bool, fingerprint: str, vmapped_seeds: tuple = (),
+                 batch_devices: int = 1):
         self.run, self.out = run, Path(out)
         self.loop = {"step": 0, "chunk": 0, "best_step": None, "best_score": None}
         self.resume = resume
@@ -306,7 +342,8 @@ class _RunHost:
                 "source": dataset.source, "size": len(dataset), "obs_dim": dataset.obs_dim,
                 "act_dim": dataset.act_dim, "fingerprint": fingerprint,
                 "metadata": dataset.metadata},
-            "jax": {"version": jax.__version__, "backend": jax.default_backend()},
+            "jax": {"version": jax.__version__, "backend": jax.default_backend(),
+                    "batch_devices": batch_devices},  # what --batch-devices came to
         }
         if vmapped_seeds:
             record["vmapped_with_seeds"] = list(vmapped_seeds)
@@ -387,6 +424,7 @@ class _RunHost:
                             "worst_0.1_return": self.loop["best_score"]},
                    "train_time_s": train_time,
                    "updates_per_s": (self.run.steps - first) / train_time,
+                   "batch_devices": self.record["jax"]["batch_devices"],
                    "final_returns": [float(r) for r in returns["returns"]]}
         if "vmapped_with_seeds" in self.record:
             summary["vmapped_with_seeds"] = self.record["vmapped_with_seeds"]
@@ -436,13 +474,17 @@ def train_seeds(algo: Algorithm, config, runs: list[RunArgs], dataset: Transitio
     config.validate()
     run = runs[0]
     multi = len(runs) > 1
-    mesh = batch_mesh(run.batch_devices, config.batch_size)
+    devices = run.batch_devices
+    if devices == "auto":
+        devices = auto_batch_devices(algo, config, dataset.obs_dim, dataset.act_dim)
+    mesh = batch_mesh(devices, config.batch_size)
     fingerprint = dataset_fingerprint(dataset)
     if not resume:  # every seed's directory is checked before any is created
         for out in outs:
             check_run_dir(out)
     hosts = [_RunHost(algo, config, r, dataset, o, resume, fingerprint,
-                      tuple(seeds) if multi else ()) for r, o in zip(runs, outs, strict=True)]
+                      tuple(seeds) if multi else (), devices)
+             for r, o in zip(runs, outs, strict=True)]
     key_pairs = [jax.random.split(jax.random.PRNGKey(s)) for s in seeds]
     states = [algo.init(config, dataset.obs_dim, dataset.act_dim, k[0]) for k in key_pairs]
     train_keys = [k[1] for k in key_pairs]
