@@ -8,6 +8,7 @@ each device count, their calls alternated (`bench.paired_ms`), so that the rule
 every row.
 
     python scripts/batch_devices_sweep.py --calls 6 --json docs/results/batch_devices_sweep.json
+    python scripts/batch_devices_sweep.py --devices 2 4 --only ... --json ...
 """
 
 from __future__ import annotations
@@ -16,17 +17,13 @@ import argparse
 import dataclasses
 import time
 
-from mqncqr.train import request_cpu_devices
+import jax
 
-request_cpu_devices(2)  # before JAX's first computation
-
-import jax  # noqa: E402
-
-from mqncqr import bench, cost  # noqa: E402
-from mqncqr.algos import get_algorithm  # noqa: E402
-from mqncqr.io import write_json_atomic  # noqa: E402
-from mqncqr.tasks import get_task  # noqa: E402
-from mqncqr.train import batch_mesh, make_train_chunk, replicated  # noqa: E402
+from mqncqr import bench, cost
+from mqncqr.algos import get_algorithm
+from mqncqr.io import write_json_atomic
+from mqncqr.tasks import get_task
+from mqncqr.train import batch_mesh, make_train_chunk, replicated, request_cpu_devices
 
 SAC = (("cql_penalty", False), ("q_layers", 2))
 PAPER = tuple(dict(bench.RELEASED_MQN, penalty="paper").items())
@@ -61,27 +58,33 @@ def setup(algo_name: str, task_name: str | None, overrides: tuple):
     return algo, config, state, bench.random_data(100_000, s, a)
 
 
-def measure(label, algo_name, task_name, overrides, calls: int, seconds_per_call: float):
+def measure(label, algo_name, task_name, overrides, calls: int, seconds_per_call: float,
+            devices: tuple = (1, 2)):
     algo, config, state, data = setup(algo_name, task_name, overrides)
     head = jax.tree.map(lambda x: x[: config.batch_size], data)
     _, flops = cost.expected_update_flops(algo, config, state, head)
     # about `seconds_per_call` per call at 100 GFLOP/s, at least 4 updates and at most 200
     steps = int(min(200, max(4, round(seconds_per_call * 100e9 / (flops or 1e9)))))
     programs, key = {}, jax.random.PRNGKey(1)
-    for devices in (1, 2):
-        mesh = batch_mesh(devices, config.batch_size)
+    for count in devices:
+        mesh = batch_mesh(count, config.batch_size)
         args = (*replicated((state, data), mesh), key)
         chunk = make_train_chunk(algo, config, steps, None, mesh)
-        programs[str(devices)] = (chunk.lower(*args).compile(), args)
+        programs[str(count)] = (chunk.lower(*args).compile(), args)
     timings = bench.paired_ms(programs, calls)
     ups = {d: steps / t["median_ms"] * 1e3 for d, t in timings.items()}
+    first = str(devices[0])
     row = {"label": label, "algo": algo.name, "task": task_name or "hopper sizes",
            "gflop_per_update": None if flops is None else flops / 1e9, "scan_steps": steps,
-           "updates_per_s_1_device": ups["1"], "updates_per_s_2_devices": ups["2"],
-           "gain": ups["2"] / ups["1"] - 1, "timings": timings,
+           "updates_per_s": ups, "gain_over": first,
+           "gains": {d: u / ups[first] - 1 for d, u in ups.items()}, "timings": timings,
            "config": dataclasses.asdict(config)}
-    print(f"{label}: {row['gflop_per_update']:.3g} GFLOP per update, {ups['1']:.4g} -> "
-          f"{ups['2']:.4g} updates/s ({row['gain']:+.0%})", flush=True)
+    if "1" in ups and "2" in ups:  # the first run's fields
+        row.update(updates_per_s_1_device=ups["1"], updates_per_s_2_devices=ups["2"],
+                   gain=ups["2"] / ups["1"] - 1)
+    print(f"{label}: {row['gflop_per_update']:.3g} GFLOP per update, " + ", ".join(
+        f"{d} devices {u:.4g} updates/s ({row['gains'][d]:+.0%})" for d, u in ups.items()),
+        flush=True)
     return row
 
 
@@ -90,15 +93,19 @@ def main():
     parser.add_argument("--calls", type=int, default=6, help="timed calls per device count")
     parser.add_argument("--seconds-per-call", type=float, default=1.5)
     parser.add_argument("--only", nargs="*", help="labels of the rows to run (default: all)")
+    parser.add_argument("--devices", nargs="+", type=int, default=[1, 2],
+                        help="device counts to compare, the first the reference")
     parser.add_argument("--json", help="write the rows here, after every row")
     args = parser.parse_args()
-    result = {"calls": args.calls, "machine": bench.machine(), "rows": []}
+    request_cpu_devices(max(args.devices))  # before JAX's first computation
+    result = {"calls": args.calls, "devices": args.devices, "machine": bench.machine(),
+              "rows": []}
     for label, algo_name, task_name, overrides in ROWS:
         if args.only and label not in args.only:
             continue
         start = time.perf_counter()
         row = measure(label, algo_name, task_name, overrides, args.calls,
-                      args.seconds_per_call)
+                      args.seconds_per_call, tuple(args.devices))
         row["wall_s"] = time.perf_counter() - start
         result["rows"].append(row)
         if args.json:

@@ -105,17 +105,22 @@ def test_auto_splits_the_algorithms_that_gain_from_their_size_on(monkeypatch):
     state = mqn.init(config, *dims, jax.random.PRNGKey(0))  # arrays, not shapes
     batch = jax.tree.map(lambda x: x[: config.batch_size], task.make_dataset(64, 0).as_batch())
     gflop = cost.expected_update_flops(mqn, config, state, batch)[1] / 1e9
-    assert 0 < gflop < mqn.split_batch_from_gflop  # the tiny update is not split by default
+    assert 0 < gflop < mqn.split_batch[0][0]  # the tiny update is not split by default
     assert auto_batch_devices(mqn, config, *dims) == 1
-    at = lambda threshold: dataclasses.replace(mqn, split_batch_from_gflop=threshold)  # noqa: E731
-    assert auto_batch_devices(at(0.99 * gflop), config, *dims) == 2
-    assert auto_batch_devices(at(1.01 * gflop), config, *dims) == 1
-    assert auto_batch_devices(at(None), config, *dims) == 1
-    assert auto_batch_devices(at(0.0), dataclasses.replace(config, batch_size=33), *dims) == 1
+    at = lambda *steps: dataclasses.replace(mqn, split_batch=steps)  # noqa: E731
+    assert auto_batch_devices(at((0.99 * gflop, 2)), config, *dims) == 2
+    assert auto_batch_devices(at((1.01 * gflop, 2)), config, *dims) == 1
+    assert auto_batch_devices(at(), config, *dims) == 1
+    assert auto_batch_devices(at((0.0, 2)), dataclasses.replace(config, batch_size=33),
+                              *dims) == 1
+    # a step past the devices JAX has (conftest's 2) is passed over, not an error
+    assert auto_batch_devices(at((0.0, 2), (0.0, 4)), config, *dims) == 2
     for name in ("cql", "oraac", "bc"):  # measured not to gain
-        assert get_algorithm(name).split_batch_from_gflop is None
+        assert get_algorithm(name).split_batch == ()
+    assert train_module.auto_cpu_devices() == max(n for _, n in mqn.split_batch)
     monkeypatch.setattr(train_module, "usable_cores", lambda: 1)
-    assert auto_batch_devices(at(0.0), config, *dims) == 1
+    assert auto_batch_devices(at((0.0, 2)), config, *dims) == 1
+    assert train_module.auto_cpu_devices() == 1
 
 
 def test_cli_trains_on_two_devices_and_records_it(tmp_path, capsys):
@@ -154,7 +159,7 @@ def test_cli_auto_records_what_it_chose(tmp_path, capsys, monkeypatch):
     assert json.loads((out / "summary.json").read_text())["batch_devices"] == 1
     from mqncqr import algos
 
-    lowered = dataclasses.replace(algos.ALGORITHMS["mqn-cqr"], split_batch_from_gflop=0.0)
+    lowered = dataclasses.replace(algos.ALGORITHMS["mqn-cqr"], split_batch=((0.0, 2),))
     monkeypatch.setitem(algos.ALGORITHMS, "mqn-cqr", lowered)
     code, printed, err = run_cli([*flags, "--batch-devices", "auto", "--out",
                                   str(tmp_path / "two")], capsys)

@@ -81,8 +81,9 @@ class RunArgs:
     the same update to float rounding. On a CPU, JAX is given that many CPU devices sharing
     its cores, whose programs then run side by side: on 2 cores, 2 make the hopper-sized
     MQN-CQR updates about a third faster, and SAC-sized ones about a quarter slower
-    (docs/performance.md). auto: 2 on a CPU with 2 or more cores for the algorithms measured
-    to gain, from their update's size on (`auto_batch_devices`), else 1."""
+    (docs/performance.md). auto: on a CPU with 2 or more cores, 4 CPU devices for the
+    algorithms measured to gain (MQN-CQR, IQN-CQR) from their update's size on
+    (`auto_batch_devices`; 2 where JAX has only 2), else 1."""
 
     def validate(self) -> None:
         for name in ("steps", "scan_steps", "final_episodes", "checkpoint_every"):
@@ -112,12 +113,22 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
+def auto_cpu_devices() -> int:
+    """The CPU devices `--batch-devices auto` may use: the most any algorithm's `split_batch`
+    names, on a machine with 2 or more usable cores; else 1."""
+    from mqncqr.algos import ALGORITHMS
+
+    if usable_cores() < 2:
+        return 1
+    return max([1] + [count for algo in ALGORITHMS.values() for _, count in algo.split_batch])
+
+
 def request_cpu_devices(count: int | str) -> None:
-    """Ask JAX for `count` CPU devices (auto: 2 where there are 2 or more cores), for
-    `batch_devices` on a CPU. Only possible before JAX's first computation (the CLI calls it
-    first thing); later, :func:`batch_mesh` says how many there are."""
+    """Ask JAX for `count` CPU devices (auto: :func:`auto_cpu_devices`), for `batch_devices`
+    on a CPU. Only possible before JAX's first computation (the CLI calls it first thing);
+    later, :func:`batch_mesh` says how many there are."""
     if count == "auto":
-        count = 2 if usable_cores() >= 2 else 1
+        count = auto_cpu_devices()
     if count > 1 and jax.config.jax_num_cpu_devices < count:
         try:
             jax.config.update("jax_num_cpu_devices", count)
@@ -126,15 +137,18 @@ def request_cpu_devices(count: int | str) -> None:
 
 
 def auto_batch_devices(algo: Algorithm, config, obs_dim: int, act_dim: int) -> int:
-    """What `--batch-devices auto` means here: 2 on a CPU backend with 2 or more cores and 2
-    CPU devices, for an even batch, where one update costs at least the algorithm's
-    `split_batch_from_gflop` (XLA's count of the lowered update, traced on shapes alone);
-    else 1. Accelerators get 1: one GPU has nothing to split, and several are unmeasured."""
+    """What `--batch-devices auto` means here: on a CPU backend with 2 or more usable cores,
+    the devices of the last of the algorithm's `split_batch` steps that one update's cost
+    reaches (XLA's count of the lowered update, traced on shapes alone), among the steps
+    whose device count JAX has and the batch divides; else 1. Accelerators get 1: one GPU
+    has nothing to split, and several are unmeasured."""
     from mqncqr.cost import expected_update_flops
 
-    threshold = algo.split_batch_from_gflop
-    if (threshold is None or jax.default_backend() != "cpu" or usable_cores() < 2
-            or len(jax.devices()) < 2 or config.batch_size % 2):
+    if not algo.split_batch or jax.default_backend() != "cpu" or usable_cores() < 2:
+        return 1
+    usable = [(gflop, count) for gflop, count in algo.split_batch
+              if count <= len(jax.devices()) and config.batch_size % count == 0]
+    if not usable:
         return 1
     state = jax.eval_shape(lambda key: algo.init(config, obs_dim, act_dim, key),
                            jax.random.PRNGKey(0))
@@ -143,7 +157,9 @@ def auto_batch_devices(algo: Algorithm, config, obs_dim: int, act_dim: int) -> i
         (b, obs_dim), (b, act_dim), (b,), (b, obs_dim), (b,))))
     full_set, flops = expected_update_flops(algo, config, state, batch)
     flops = flops if flops is not None else full_set  # the median anchor: at most the full set
-    return 2 if flops is not None and flops >= threshold * 1e9 else 1
+    if flops is None:
+        return 1
+    return max([1] + [count for gflop, count in usable if flops >= gflop * 1e9])
 
 
 def batch_mesh(devices: int, batch_size: int) -> jax.sharding.Mesh | None:

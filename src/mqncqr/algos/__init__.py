@@ -22,31 +22,34 @@ class Algorithm:
     quantiles: Callable | None = None  # (config, state, obs, act, fractions) -> [E, ..., N]
     defaults: tuple = ()  # field overrides of config_cls's defaults, as (name, value) pairs
     description: str = ""
-    # `--batch-devices auto` splits each minibatch across 2 CPU devices where one update costs
-    # at least this many GFLOP (None: never); measured by scripts/batch_devices_sweep.py
-    split_batch_from_gflop: float | None = None
+    # `--batch-devices auto` on a CPU: (GFLOP per update, CPU devices) steps, ascending; each
+    # minibatch is split across the devices of the last step the update's size reaches (none
+    # reached, or (): 1 device); measured by scripts/batch_devices_sweep.py
+    split_batch: tuple = ()
 
     def default_config(self):
         return self.config_cls(**dict(self.defaults))
 
 
-# MQN-CQR's blocked passes run per device when the batch is split: measured (1 -> 2 CPU
-# devices on 2 cores, docs/results/batch_devices_sweep.json) +3% at 0.42 GFLOP per update
-# (pointmass), +43% at 1.55 (two-paths), +20-33% at hopper sizes; CQL -1% at 13.5, O-RAAC -3%
-# at 4.6, SAC -25% and BC -34%: not split
-SPLIT_MQN_CQR_FROM_GFLOP = 1.0
+# MQN-CQR's blocked passes run per device when the batch is split. Measured on 2 cores
+# (docs/results/batch_devices_sweep*.json, ab_batch_devices_1_2_4*.json), 1 -> 2 CPU devices:
+# +3% at 0.42 GFLOP per update (pointmass), +43% at 1.55 (two-paths), +20-49% at hopper
+# sizes; 2 -> 4: -10% at 0.42, +22-25% at 1.55-2.2, +14-22% at hopper sizes. CQL -1% at
+# 13.5, O-RAAC -3% at 4.6, SAC -25% and BC -34% on 2 devices: not split. 2 where JAX has
+# only 2 CPU devices (a library caller's choice)
+SPLIT_MQN_CQR = ((1.0, 2), (1.0, 4))
 
 ALGORITHMS = {
     "mqn-cqr": Algorithm(
         "mqn-cqr", mqn_cqr.MQNCQRConfig, mqn_cqr.init, mqn_cqr.update, mqn_cqr.act,
         mqn_cqr.quantiles, description="monotonic quantile critic + conservative QR + risk actor",
-        split_batch_from_gflop=SPLIT_MQN_CQR_FROM_GFLOP,
+        split_batch=SPLIT_MQN_CQR,
     ),
     "iqn-cqr": Algorithm(
         "iqn-cqr", mqn_cqr.MQNCQRConfig, mqn_cqr.init, mqn_cqr.update, mqn_cqr.act,
         mqn_cqr.quantiles, defaults=(("critic", "iqn"),),
         description="the same update with an ordinary IQN critic (CODAC; Fig. 7 ablation)",
-        split_batch_from_gflop=SPLIT_MQN_CQR_FROM_GFLOP,
+        split_batch=SPLIT_MQN_CQR,
     ),
     "cql": Algorithm(
         "cql", cql.CQLConfig, cql.init, cql.update, common.deterministic_action,
