@@ -34,11 +34,11 @@ for _name, _value in _CACHE_SETTINGS.items():
     # own process then finds in the cache
     os.environ[_name.upper()] = str(_value)
 
-# two CPU devices, so that `batch_devices = 2` (a minibatch split across devices) is tested
-# in this process; every other program runs on the first, as it would without them
-jax.config.update("jax_num_cpu_devices", 2)
-os.environ["JAX_NUM_CPU_DEVICES"] = "2"  # and in the processes a test starts (the same cache)
-
+# four CPU devices, so that a minibatch split across 2 and across 4 (`batch_devices`, whose
+# `auto` takes 4 on a CPU) is tested in this process; every other program runs on the first,
+# as it would without them
+jax.config.update("jax_num_cpu_devices", 4)
+os.environ["JAX_NUM_CPU_DEVICES"] = "4"  # and in the processes a test starts (the same cache)
 
 
 @pytest.fixture(autouse=True)

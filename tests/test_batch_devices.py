@@ -1,6 +1,6 @@
 """`batch_devices`: each minibatch split across devices in one SPMD program gives the
 single-device updates (to float rounding), compiles once, and refuses what it cannot split.
-(conftest gives this process two CPU devices.)"""
+(conftest gives this process four CPU devices.)"""
 
 from __future__ import annotations
 
@@ -60,28 +60,32 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("name", list(CASES))
-def test_a_batch_split_across_two_devices_gives_the_one_device_updates(name, monkeypatch):
+# 4 devices for the paper path (what auto takes on a CPU), 2 for the others
+@pytest.mark.parametrize("name, devices", [(name, 4 if name == "mqn-cqr-paper-blocked" else 2)
+                                           for name in CASES])
+def test_a_batch_split_across_devices_gives_the_one_device_updates(name, devices, monkeypatch):
     monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)  # blocks of the tiny batch: 4 of 8
     monkeypatch.setattr(networks, "BLOCK_MIN_ELEMENTS", 1)
     algo_name, overrides, seeds = CASES[name]
     one_state, one_metrics, _, one_text = _train_chunks(algo_name, overrides, 1, seeds)
-    two_state, two_metrics, chunk, two_text = _train_chunks(algo_name, overrides, 2, seeds)
+    split_state, split_metrics, chunk, split_text = _train_chunks(
+        algo_name, overrides, devices, seeds)
     assert chunk._cache_size() == 1  # the replicated state it returns is what it takes
-    # partitioned: each device's gradients are summed across the two
-    assert "all-reduce(" in two_text and "all-reduce(" not in one_text
+    # partitioned: each device's gradients are summed across the devices
+    assert "all-reduce(" in split_text and "all-reduce(" not in one_text
     if algo_name == "mqn-cqr":  # the blocked passes run per device, one sum at the end each
-        summed_once = [line for line in two_text.splitlines()
+        summed_once = [line for line in split_text.splitlines()
                        if "all-reduce(" in line and "shard_map/psum" in line]
         assert summed_once, "no blocked pass ran per device"
-    assert next(iter(jax.tree.leaves(two_state))).sharding.device_set == set(jax.devices()[:2])
-    for a, b in zip(leaves(one_state), leaves(two_state), strict=True):
+    assert next(iter(jax.tree.leaves(split_state))).sharding.device_set == set(
+        jax.devices()[:devices])
+    for a, b in zip(leaves(one_state), leaves(split_state), strict=True):
         np.testing.assert_allclose(b, a, rtol=2e-4, atol=2e-5)
-    assert one_metrics.keys() == two_metrics.keys()
+    assert one_metrics.keys() == split_metrics.keys()
     for key in one_metrics:
-        np.testing.assert_allclose(two_metrics[key], one_metrics[key], rtol=1e-3, atol=1e-4,
+        np.testing.assert_allclose(split_metrics[key], one_metrics[key], rtol=1e-3, atol=1e-4,
                                    err_msg=key)
-    assert int(np.max(np.asarray(two_state.step))) == UPDATES * CALLS
+    assert int(np.max(np.asarray(split_state.step))) == UPDATES * CALLS
 
 
 def test_batch_mesh_refuses_what_it_cannot_split():
@@ -89,8 +93,8 @@ def test_batch_mesh_refuses_what_it_cannot_split():
     assert batch_mesh(2, 32).devices.shape == (2,)
     with pytest.raises(ValueError, match="batch_size 33 does not split across --batch-devices 2"):
         batch_mesh(2, 33)
-    with pytest.raises(ValueError, match="needs 3 cpu devices but JAX has 2.*jax_num_cpu_devices"):
-        batch_mesh(3, 33 * 2)
+    with pytest.raises(ValueError, match="needs 5 cpu devices but JAX has 4.*jax_num_cpu_devices"):
+        batch_mesh(5, 5 * 2)
     for bad in (0, "two", 1.5):
         with pytest.raises(ValueError, match="--batch-devices must be a positive integer or auto"):
             RunArgs(batch_devices=bad).validate()
@@ -113,8 +117,10 @@ def test_auto_splits_the_algorithms_that_gain_from_their_size_on(monkeypatch):
     assert auto_batch_devices(at(), config, *dims) == 1
     assert auto_batch_devices(at((0.0, 2)), dataclasses.replace(config, batch_size=33),
                               *dims) == 1
-    # a step past the devices JAX has (conftest's 2) is passed over, not an error
-    assert auto_batch_devices(at((0.0, 2), (0.0, 4)), config, *dims) == 2
+    assert auto_batch_devices(at((0.0, 2), (0.0, 4)), config, *dims) == 4  # the last reached
+    assert auto_batch_devices(at((0.0, 2), (1.01 * gflop, 4)), config, *dims) == 2
+    # a step past the devices JAX has (conftest's 4) is passed over, not an error
+    assert auto_batch_devices(at((0.0, 2), (0.0, 8)), config, *dims) == 2
     for name in ("cql", "oraac", "bc"):  # measured not to gain
         assert get_algorithm(name).split_batch == ()
     assert train_module.auto_cpu_devices() == max(n for _, n in mqn.split_batch)
@@ -124,7 +130,7 @@ def test_auto_splits_the_algorithms_that_gain_from_their_size_on(monkeypatch):
 
 
 def test_cli_trains_on_two_devices_and_records_it(tmp_path, capsys):
-    assert len(jax.devices()) == 2  # JAX started with conftest's two: fixed from here on
+    assert len(jax.devices()) == 4  # JAX started with conftest's four: fixed from here on
     out = tmp_path / "two"
     code, printed, err = run_cli(["train", "--dataset", "two-paths", "--dataset-size", "500",
                                   "--steps", "20", "--scan-steps", "10", "--eval-every", "0",
@@ -138,10 +144,10 @@ def test_cli_trains_on_two_devices_and_records_it(tmp_path, capsys):
     code, _, err = run_cli(["train", "--resume", "--out", str(out), "--steps", "30"], capsys)
     assert code == 0, err
     assert json.loads((out / "summary.json").read_text())["steps"] == 30
-    code, _, err = run_cli(["train", "--steps", "10", "--batch-devices", "4", *TINY_FLAGS,
-                            "--out", str(tmp_path / "four")], capsys)
-    assert_one_line_error(code, err, "--batch-devices 4 needs 4 cpu devices")
-    assert not (tmp_path / "four").exists()
+    code, _, err = run_cli(["train", "--steps", "10", "--batch-devices", "8", *TINY_FLAGS,
+                            "--out", str(tmp_path / "eight")], capsys)
+    assert_one_line_error(code, err, "--batch-devices 8 needs 8 cpu devices")
+    assert not (tmp_path / "eight").exists()
 
 
 def test_cli_auto_records_what_it_chose(tmp_path, capsys, monkeypatch):
@@ -159,11 +165,11 @@ def test_cli_auto_records_what_it_chose(tmp_path, capsys, monkeypatch):
     assert json.loads((out / "summary.json").read_text())["batch_devices"] == 1
     from mqncqr import algos
 
-    lowered = dataclasses.replace(algos.ALGORITHMS["mqn-cqr"], split_batch=((0.0, 2),))
+    lowered = dataclasses.replace(algos.ALGORITHMS["mqn-cqr"], split_batch=((0.0, 2), (0.0, 4)))
     monkeypatch.setitem(algos.ALGORITHMS, "mqn-cqr", lowered)
     code, printed, err = run_cli([*flags, "--batch-devices", "auto", "--out",
                                   str(tmp_path / "two")], capsys)
     assert code == 0, err
-    assert "each minibatch split across 2 devices" in printed
+    assert "each minibatch split across 4 devices" in printed
     assert json.loads((tmp_path / "two" / "config.json").read_text())["jax"][
-        "batch_devices"] == 2
+        "batch_devices"] == 4

@@ -78,6 +78,13 @@ CASES = {
                                   scan_steps=8, batch_devices=2),
     "mqn-cqr-paper-2dev": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items()),
                                batch_devices=2),
+    # and across 4 (`--batch-devices auto`'s choice for these on a CPU with 2 or more cores)
+    "mqn-cqr-cql-4dev": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql").items()),
+                             scan_steps=8, batch_devices=4),
+    "mqn-cqr-cql-fast-4dev": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8)),
+                                  scan_steps=8, batch_devices=4),
+    "mqn-cqr-paper-4dev": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items()),
+                               batch_devices=4),
     "mqn-cqr-paper-default": Case("mqn-cqr", (("penalty", "paper"),)),
     # the same with bf16 matmuls (fp32 accumulation): does reduced precision pay here?
     "mqn-cqr-cql-fast-bf16": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8),
@@ -93,6 +100,9 @@ CASES = {
     "mqn-cqr-paper-5seeds-2dev": Case("mqn-cqr", tuple(dict(RELEASED_MQN,
                                                             penalty="paper").items()),
                                       seeds=5, scan_steps=4, batch_devices=2),
+    "mqn-cqr-paper-5seeds-4dev": Case("mqn-cqr", tuple(dict(RELEASED_MQN,
+                                                            penalty="paper").items()),
+                                      seeds=5, scan_steps=4, batch_devices=4),
     "mqn-cqr-cql-5seeds": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql").items()),
                                seeds=5, scan_steps=8),
     # for a GPU, where a loop of small kernels may lose to one large pass: -fast with its
