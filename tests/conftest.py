@@ -35,8 +35,8 @@ for _name, _value in _CACHE_SETTINGS.items():
     os.environ[_name.upper()] = str(_value)
 
 # four CPU devices, so that a minibatch split across 2 and across 4 (`batch_devices`, whose
-# `auto` takes 4 on a CPU) is tested in this process; every other program runs on the first,
-# as it would without them
+# `auto` takes 4 or 8 on a CPU) is tested in this process; every other program runs on the
+# first, as it would without them
 jax.config.update("jax_num_cpu_devices", 4)
 os.environ["JAX_NUM_CPU_DEVICES"] = "4"  # and in the processes a test starts (the same cache)
 

@@ -60,7 +60,7 @@ CASES = {
 }
 
 
-# 4 devices for the paper path (what auto takes on a CPU), 2 for the others
+# 4 devices for the paper path (auto takes 4 or 8 on a CPU), 2 for the others
 @pytest.mark.parametrize("name, devices", [(name, 4 if name == "mqn-cqr-paper-blocked" else 2)
                                            for name in CASES])
 def test_a_batch_split_across_devices_gives_the_one_device_updates(name, devices, monkeypatch):
@@ -123,10 +123,11 @@ def test_auto_splits_the_algorithms_that_gain_from_their_size_on(monkeypatch):
     assert auto_batch_devices(at((0.0, 2), (0.0, 8)), config, *dims) == 2
     for name in ("cql", "oraac", "bc"):  # measured not to gain
         assert get_algorithm(name).split_batch == ()
-    assert train_module.auto_cpu_devices() == max(n for _, n in mqn.split_batch)
+    assert train_module.auto_cpu_devices(mqn) == max(n for _, n in mqn.split_batch)
+    assert train_module.auto_cpu_devices(get_algorithm("cql")) == 1  # no extra devices
     monkeypatch.setattr(train_module, "usable_cores", lambda: 1)
     assert auto_batch_devices(at((0.0, 2)), config, *dims) == 1
-    assert train_module.auto_cpu_devices() == 1
+    assert train_module.auto_cpu_devices(mqn) == 1
 
 
 def test_cli_trains_on_two_devices_and_records_it(tmp_path, capsys):

@@ -70,21 +70,6 @@ CASES = {
     "mqn-cqr-cql-fast": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8)),
                              scan_steps=8),
     "mqn-cqr-paper": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items())),
-    # the same three split across 2 CPU devices (`--batch-devices 2`), whose programs run
-    # side by side on the 2 cores (for the rest of this table one device uses both)
-    "mqn-cqr-cql-2dev": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql").items()),
-                             scan_steps=8, batch_devices=2),
-    "mqn-cqr-cql-fast-2dev": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8)),
-                                  scan_steps=8, batch_devices=2),
-    "mqn-cqr-paper-2dev": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items()),
-                               batch_devices=2),
-    # and across 4 (`--batch-devices auto`'s choice for these on a CPU with 2 or more cores)
-    "mqn-cqr-cql-4dev": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql").items()),
-                             scan_steps=8, batch_devices=4),
-    "mqn-cqr-cql-fast-4dev": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8)),
-                                  scan_steps=8, batch_devices=4),
-    "mqn-cqr-paper-4dev": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items()),
-                               batch_devices=4),
     "mqn-cqr-paper-default": Case("mqn-cqr", (("penalty", "paper"),)),
     # the same with bf16 matmuls (fp32 accumulation): does reduced precision pay here?
     "mqn-cqr-cql-fast-bf16": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8),
@@ -97,12 +82,6 @@ CASES = {
     # five seeds in one vmapped program (on a GPU, also try mqn-cqr-cql-5seeds)
     "mqn-cqr-paper-5seeds": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items()),
                                  seeds=5, scan_steps=4),
-    "mqn-cqr-paper-5seeds-2dev": Case("mqn-cqr", tuple(dict(RELEASED_MQN,
-                                                            penalty="paper").items()),
-                                      seeds=5, scan_steps=4, batch_devices=2),
-    "mqn-cqr-paper-5seeds-4dev": Case("mqn-cqr", tuple(dict(RELEASED_MQN,
-                                                            penalty="paper").items()),
-                                      seeds=5, scan_steps=4, batch_devices=4),
     "mqn-cqr-cql-5seeds": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql").items()),
                                seeds=5, scan_steps=8),
     # for a GPU, where a loop of small kernels may lose to one large pass: -fast with its
@@ -115,6 +94,13 @@ CASES = {
         RELEASED_MQN, penalty="cql", penalty_by_fraction=False).items()), seeds=5,
         scan_steps=4),
 }
+# the same split across 2 and 4 CPU devices (`--batch-devices`; 4 is what `auto` takes for
+# these on a CPU), whose programs run side by side on the cores (one device uses them all).
+# Not 8: a bench naming one makes JAX create 8, which slow the 1-device cases (SAC -37%)
+for _name in ("mqn-cqr-cql", "mqn-cqr-cql-fast", "mqn-cqr-paper", "mqn-cqr-paper-5seeds"):
+    for _devices in (2, 4):
+        CASES[f"{_name}-{_devices}dev"] = dataclasses.replace(CASES[_name],
+                                                              batch_devices=_devices)
 # what `mqncqr bench` runs without --cases: everything that fits a 24 GiB, 2-core machine
 TOO_LARGE_FOR_CPU = ("mqn-cqr-cql-5seeds", "mqn-cqr-cql-whole-set-5seeds")
 DEFAULT_CASES = tuple(n for n in CASES if n not in TOO_LARGE_FOR_CPU)

@@ -120,7 +120,7 @@ def cmd_train(argv: list[str]) -> int:
     run, config = parsed.run, parsed.config
     run.validate()
     config.validate()
-    request_cpu_devices(run.batch_devices)  # before JAX's first computation
+    request_cpu_devices(run.batch_devices, (algo,))  # before JAX's first computation
     dataset = task.make_dataset(run.dataset_size or task.default_size, run.dataset_seed)
     risk = getattr(config, "risk", "neutral").replace(":", "")
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -205,7 +205,7 @@ def _resume(argv: list[str]) -> int:
     runs = [dataclasses.replace(r, steps=known.steps or r.steps,
                                 progress=r.progress and not known.no_progress)
             for _, _, r, _ in saved]
-    request_cpu_devices(runs[0].batch_devices)  # before JAX's first computation
+    request_cpu_devices(runs[0].batch_devices, (algo,))  # before JAX's first computation
     task = get_task(runs[0].dataset, runs[0].env, runs[0].stochastic)
     dataset = task.make_dataset(runs[0].dataset_size or task.default_size, runs[0].dataset_seed)
     _, summaries = train_seeds(algo, config, runs, dataset, task, dirs, resume=True)
@@ -333,7 +333,7 @@ def cmd_plot(argv: list[str]) -> int:
 
 
 def cmd_compare(argv: list[str]) -> int:
-    from mqncqr.algos import ALGORITHMS
+    from mqncqr.algos import ALGORITHMS, ALIASES
     from mqncqr.compare import compare, results_markdown
     from mqncqr.train import RunArgs, request_cpu_devices
 
@@ -353,7 +353,9 @@ def cmd_compare(argv: list[str]) -> int:
     parser.add_argument("--out", required=True, help="folder for the runs and the results")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
-    request_cpu_devices(RunArgs.batch_devices)  # the runs' default, before JAX starts
+    known = [ALGORITHMS[ALIASES.get(n.lower(), n.lower())] for n in args.algos
+             if ALIASES.get(n.lower(), n.lower()) in ALGORITHMS]  # compare() names the rest
+    request_cpu_devices(RunArgs.batch_devices, tuple(known))  # the runs' default, before JAX
     results = compare(args.algos, args.dataset, args.risk, args.seeds, args.steps, args.out,
                       progress=not args.no_progress, log=lambda m: print(m, flush=True),
                       command=" ".join(["mqncqr", "compare", *argv]))

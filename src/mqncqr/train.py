@@ -83,7 +83,7 @@ class RunArgs:
     MQN-CQR updates about a third faster, and SAC-sized ones about a quarter slower
     (docs/performance.md). auto: on a CPU with 2 or more cores, 4 CPU devices for the
     algorithms measured to gain (MQN-CQR, IQN-CQR) from their update's size on
-    (`auto_batch_devices`; 2 where JAX has only 2), else 1."""
+    (`auto_batch_devices`), else 1."""
 
     def validate(self) -> None:
         for name in ("steps", "scan_steps", "final_episodes", "checkpoint_every"):
@@ -113,22 +113,21 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
-def auto_cpu_devices() -> int:
-    """The CPU devices `--batch-devices auto` may use: the most any algorithm's `split_batch`
-    names, on a machine with 2 or more usable cores; else 1."""
-    from mqncqr.algos import ALGORITHMS
-
+def auto_cpu_devices(algo: Algorithm) -> int:
+    """The CPU devices `--batch-devices auto` may use for `algo`: the most its `split_batch`
+    steps name, on a machine with 2 or more usable cores; else 1 (extra CPU devices slow the
+    programs that do not use them: 8 made SAC's 37% slower, docs/performance.md)."""
     if usable_cores() < 2:
         return 1
-    return max([1] + [count for algo in ALGORITHMS.values() for _, count in algo.split_batch])
+    return max([1] + [count for _, count in algo.split_batch])
 
 
-def request_cpu_devices(count: int | str) -> None:
-    """Ask JAX for `count` CPU devices (auto: :func:`auto_cpu_devices`), for `batch_devices`
-    on a CPU. Only possible before JAX's first computation (the CLI calls it first thing);
-    later, :func:`batch_mesh` says how many there are."""
+def request_cpu_devices(count: int | str, algos: tuple = ()) -> None:
+    """Ask JAX for `count` CPU devices (auto: :func:`auto_cpu_devices`, the most `algos` may
+    use), for `batch_devices` on a CPU. Only possible before JAX's first computation (the
+    CLI calls it first thing); later, :func:`batch_mesh` says how many there are."""
     if count == "auto":
-        count = auto_cpu_devices()
+        count = max([1] + [auto_cpu_devices(algo) for algo in algos])
     if count > 1 and jax.config.jax_num_cpu_devices < count:
         try:
             jax.config.update("jax_num_cpu_devices", count)

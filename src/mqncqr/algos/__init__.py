@@ -32,11 +32,13 @@ class Algorithm:
 
 
 # MQN-CQR's blocked passes run per device when the batch is split. Measured on 2 cores
-# (docs/results/batch_devices_sweep*.json, ab_batch_devices_1_2_4*.json), 1 -> 2 CPU devices:
+# (docs/results/batch_devices_sweep*.json, ab_batch_devices_*.json), 1 -> 2 CPU devices:
 # +3% at 0.42 GFLOP per update (pointmass), +43% at 1.55 (two-paths), +20-49% at hopper
-# sizes; 2 -> 4: -10% at 0.42, +22-25% at 1.55-2.2, +14-22% at hopper sizes. CQL -1% at
-# 13.5, O-RAAC -3% at 4.6, SAC -25% and BC -34% on 2 devices: not split. 2 where JAX has
-# only 2 CPU devices (a library caller's choice)
+# sizes; 2 -> 4: -10% at 0.42, +22-38% from 1.55 on; 4 -> 8: -13% and -7% at 1.55 and 2.2,
+# +4% at 6.6, +5-15% from 22.8 on. CQL -1% at 13.5, O-RAAC -3% at 4.6, SAC -25% and BC -34%
+# on 2 devices: not split. A step JAX has too few devices for is passed over. Not 8: JAX's 8
+# CPU devices slow a program that runs on one of them (SAC -37%), and the CLI must create
+# them before the update's size is known, so the quick start (1 device) would pay
 SPLIT_MQN_CQR = ((1.0, 2), (1.0, 4))
 
 ALGORITHMS = {
