@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import subprocess
+import sys
 
 import jax
 import numpy as np
@@ -17,7 +20,14 @@ from mqncqr import cost, networks
 from mqncqr import train as train_module
 from mqncqr.algos import get_algorithm
 from mqncqr.tasks import get_task
-from mqncqr.train import RunArgs, auto_batch_devices, batch_mesh, make_train_chunk, replicated
+from mqncqr.train import (
+    RunArgs,
+    auto_batch_devices,
+    auto_split_devices,
+    batch_mesh,
+    make_train_chunk,
+    replicated,
+)
 
 UPDATES, CALLS = 4, 2
 
@@ -106,9 +116,7 @@ def test_auto_splits_the_algorithms_that_gain_from_their_size_on(monkeypatch):
     mqn = get_algorithm("mqn-cqr")
     config = dataclasses.replace(task.configure(mqn.default_config()), **TINY)
     dims = (task.make_dataset(64, 0).obs_dim, task.make_dataset(64, 0).act_dim)
-    state = mqn.init(config, *dims, jax.random.PRNGKey(0))  # arrays, not shapes
-    batch = jax.tree.map(lambda x: x[: config.batch_size], task.make_dataset(64, 0).as_batch())
-    gflop = cost.expected_update_flops(mqn, config, state, batch)[1] / 1e9
+    gflop = cost.update_matmul_flops(mqn, config, *dims) / 1e9
     assert 0 < gflop < mqn.split_batch[0][0]  # the tiny update is not split by default
     assert auto_batch_devices(mqn, config, *dims) == 1
     at = lambda *steps: dataclasses.replace(mqn, split_batch=steps)  # noqa: E731
@@ -119,15 +127,33 @@ def test_auto_splits_the_algorithms_that_gain_from_their_size_on(monkeypatch):
                               *dims) == 1
     assert auto_batch_devices(at((0.0, 2), (0.0, 4)), config, *dims) == 4  # the last reached
     assert auto_batch_devices(at((0.0, 2), (1.01 * gflop, 4)), config, *dims) == 2
-    # a step past the devices JAX has (conftest's 4) is passed over, not an error
+    # what the CLI asks JAX for, and what a run gets where JAX has fewer (conftest's 4)
+    assert auto_split_devices(at((0.0, 2), (0.0, 8)), config, *dims) == 8
     assert auto_batch_devices(at((0.0, 2), (0.0, 8)), config, *dims) == 2
-    for name in ("cql", "oraac", "bc"):  # measured not to gain
+    for name in ("cql", "oraac", "bc"):  # measured not to gain: no extra devices either
         assert get_algorithm(name).split_batch == ()
-    assert train_module.auto_cpu_devices(mqn) == max(n for _, n in mqn.split_batch)
-    assert train_module.auto_cpu_devices(get_algorithm("cql")) == 1  # no extra devices
+        other = get_algorithm(name)
+        assert auto_split_devices(other, other.default_config(), *dims) == 1
     monkeypatch.setattr(train_module, "usable_cores", lambda: 1)
+    assert auto_split_devices(at((0.0, 2)), config, *dims) == 1
     assert auto_batch_devices(at((0.0, 2)), config, *dims) == 1
-    assert train_module.auto_cpu_devices(mqn) == 1
+
+
+def test_auto_split_devices_leaves_jax_unstarted():
+    """The CLI asks JAX for the devices auto_split_devices names, which is only possible
+    while JAX's backend has not started: counting the update must not start it."""
+    code = ("import jax, mqncqr.train as train; from mqncqr.algos import get_algorithm; "
+            "from mqncqr.tasks import get_task; train.usable_cores = lambda: 2; "
+            "task = get_task('two-paths'); data = task.make_dataset(500, 0); "
+            "algo = get_algorithm('mqn-cqr'); n = train.auto_split_devices(algo, "
+            "task.configure(algo.default_config()), data.obs_dim, data.act_dim); "
+            "jax.config.update('jax_num_cpu_devices', n); print(n, len(jax.devices()))")
+    env = {k: v for k, v in os.environ.items() if k != "JAX_NUM_CPU_DEVICES"}
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    wanted, have = map(int, done.stdout.split()[-2:])
+    assert wanted > 1 and have == wanted  # two-paths' update is split by default
 
 
 def test_cli_trains_on_two_devices_and_records_it(tmp_path, capsys):

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import pytest
 
 from mqncqr import bench, cost
+from mqncqr.algos import get_algorithm
 
 
 def test_update_flops_counts_one_update_exactly():
@@ -166,3 +167,30 @@ def test_machine_records_the_xla_flags_a_run_was_made_with(monkeypatch):
     assert bench.machine()["xla_flags"] == "--xla_cpu_example=1"
     monkeypatch.delenv("XLA_FLAGS")
     assert bench.machine()["xla_flags"] == ""
+
+
+def test_matmul_flops_counts_every_dot_of_a_jaxpr():
+    b, k, m, length = 3, 5, 7, 4
+    x, w = jnp.ones((b, k)), jnp.ones((k, m))
+    count = lambda f, *a: cost.matmul_flops(jax.make_jaxpr(f)(*a).jaxpr)  # noqa: E731
+    assert count(lambda x, w: x @ w, x, w) == 2 * b * k * m
+    assert count(lambda x: jnp.einsum("bij,bjk->bik", x, x), jnp.ones((2, 3, 3))) == 2 * 2 * 27
+    scanned = lambda x, w: jax.lax.scan(lambda c, _: (c @ w[:, :k], None), x, None,  # noqa: E731
+                                        length=length)[0]
+    assert count(scanned, x, jnp.ones((k, k))) == length * 2 * b * k * k
+    branches = lambda p, x, w: jax.lax.cond(p, lambda: (x @ w) @ w.T, lambda: x @ jnp.eye(k))  # noqa: E731
+    assert count(branches, True, x, w) == 2 * b * k * m + 2 * b * m * k  # the larger branch
+    # a gradient: the forward product (kept in the jaxpr) and the weight gradient's
+    assert count(lambda x, w: jax.grad(lambda w: jnp.sum(x @ w))(w), x, w) == 2 * 2 * b * k * m
+
+
+def test_update_matmul_flops_is_most_of_xla_s_count():
+    algo = get_algorithm("mqn-cqr")
+    config = dataclasses.replace(algo.default_config(), hidden=32, embed_dim=8,
+                                 actor_hidden=32, n_quantiles=8, n_target_quantiles=8,
+                                 n_risk_quantiles=8, batch_size=16, num_penalty_actions=2)
+    state = algo.init(config, 3, 2, jax.random.PRNGKey(0))
+    batch = jax.tree.map(lambda x: x[:16], bench.random_data(64, 3, 2))
+    xla = cost.expected_update_flops(algo, config, state, batch)[1]
+    matmuls = cost.update_matmul_flops(algo, config, 3, 2)
+    assert 0.5 * xla <= matmuls <= xla  # the matmuls, without the elementwise ops

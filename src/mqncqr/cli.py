@@ -120,8 +120,8 @@ def cmd_train(argv: list[str]) -> int:
     run, config = parsed.run, parsed.config
     run.validate()
     config.validate()
-    request_cpu_devices(run.batch_devices, (algo,))  # before JAX's first computation
     dataset = task.make_dataset(run.dataset_size or task.default_size, run.dataset_seed)
+    request_cpu_devices(_cpu_devices(run.batch_devices, algo, config, dataset))  # JAX unstarted
     risk = getattr(config, "risk", "neutral").replace(":", "")
     stamp = time.strftime("%Y%m%d-%H%M%S")
     if not run.seeds:
@@ -138,6 +138,15 @@ def cmd_train(argv: list[str]) -> int:
     for r, summary in zip(runs, summaries, strict=True):
         _print_summary(algo, config, r, summary, Path(r.out))
     return 0
+
+
+def _cpu_devices(batch_devices, algo, config, dataset) -> int:
+    """The CPU devices a run needs, found before JAX starts (`auto`: `auto_split_devices`)."""
+    from mqncqr.train import auto_split_devices
+
+    if batch_devices != "auto":
+        return batch_devices
+    return auto_split_devices(algo, config, dataset.obs_dim, dataset.act_dim)
 
 
 def _label(dataset: str) -> str:
@@ -205,9 +214,9 @@ def _resume(argv: list[str]) -> int:
     runs = [dataclasses.replace(r, steps=known.steps or r.steps,
                                 progress=r.progress and not known.no_progress)
             for _, _, r, _ in saved]
-    request_cpu_devices(runs[0].batch_devices, (algo,))  # before JAX's first computation
     task = get_task(runs[0].dataset, runs[0].env, runs[0].stochastic)
     dataset = task.make_dataset(runs[0].dataset_size or task.default_size, runs[0].dataset_seed)
+    request_cpu_devices(_cpu_devices(runs[0].batch_devices, algo, config, dataset))
     _, summaries = train_seeds(algo, config, runs, dataset, task, dirs, resume=True)
     for r, summary, d in zip(runs, summaries, dirs, strict=True):
         _print_summary(algo, config, r, summary, d)
@@ -355,7 +364,8 @@ def cmd_compare(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     known = [ALGORITHMS[ALIASES.get(n.lower(), n.lower())] for n in args.algos
              if ALIASES.get(n.lower(), n.lower()) in ALGORITHMS]  # compare() names the rest
-    request_cpu_devices(RunArgs.batch_devices, tuple(known))  # the runs' default, before JAX
+    if any(algo.split_batch for algo in known):  # the runs' auto, before JAX starts: 2, the
+        request_cpu_devices(2)  # count measured not to slow the runs that use one device
     results = compare(args.algos, args.dataset, args.risk, args.seeds, args.steps, args.out,
                       progress=not args.no_progress, log=lambda m: print(m, flush=True),
                       command=" ".join(["mqncqr", "compare", *argv]))

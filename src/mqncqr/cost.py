@@ -4,10 +4,13 @@ choice of `--batch-devices auto`)."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
+import jax.numpy as jnp
 
 from mqncqr.algos.mqn_cqr import penalty_in_prediction
+from mqncqr.data.dataset import Batch
 
 
 def update_cost(algo, config, state, batch, key) -> dict | None:
@@ -73,3 +76,49 @@ def expected_update_flops(algo, config, state, batch) -> tuple[float | None, flo
     full_set = update_flops(algo, flops_config, state, batch, jax.random.PRNGKey(0))
     loop = by_fraction_flops(config)
     return full_set, None if full_set is None or loop is None else full_set + loop
+
+
+def matmul_flops(jaxpr) -> float:
+    """FLOP of the matmuls (`dot_general`, 2 per multiply-add) of a jaxpr: a scan's body
+    counted once per iteration, a while loop's once, a cond at its largest branch."""
+    total = 0.0
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general":
+            (contract, _), _ = eqn.params["dimension_numbers"]
+            lhs = eqn.invars[0].aval.shape
+            total += 2.0 * math.prod(eqn.outvars[0].aval.shape) * math.prod(
+                lhs[d] for d in contract)
+        inner = [matmul_flops(sub) for sub in _sub_jaxprs(eqn.params)]
+        if eqn.primitive.name == "cond":
+            total += max(inner, default=0.0)
+        else:
+            total += sum(inner) * (eqn.params["length"] if eqn.primitive.name == "scan" else 1)
+    return total
+
+
+def _sub_jaxprs(params: dict):
+    for value in params.values():
+        for item in value if isinstance(value, tuple | list) else (value,):
+            if hasattr(item, "eqns"):  # a Jaxpr
+                yield item
+            elif hasattr(item, "jaxpr") and hasattr(item.jaxpr, "eqns"):  # a ClosedJaxpr
+                yield item.jaxpr
+
+
+def update_matmul_flops(algo, config, obs_dim: int, act_dim: int) -> float:
+    """Matmul FLOP one update runs on average, from its jaxpr traced on shapes alone, so
+    without starting JAX's backend: the CLI chooses the number of CPU devices by it, which
+    must be set before. The by-fraction penalty is counted as in `expected_update_flops`
+    (its full-set program plus the loop's expected difference; the median anchor, whose
+    trip count has no closed form, as the full set)."""
+    flops_config = config
+    if hasattr(config, "penalty_by_fraction"):
+        flops_config = dataclasses.replace(config, penalty_chunks=1, penalty_by_fraction=False,
+                                           critic_batch_blocks=1)
+    key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    state = jax.eval_shape(lambda k: algo.init(flops_config, obs_dim, act_dim, k), key)
+    b = config.batch_size
+    batch = Batch(*(jax.ShapeDtypeStruct(shape, jnp.float32) for shape in (
+        (b, obs_dim), (b, act_dim), (b,), (b, obs_dim), (b,))))
+    jaxpr = jax.make_jaxpr(lambda s, x, k: algo.update(flops_config, s, x, k))(state, batch, key)
+    return matmul_flops(jaxpr.jaxpr) + (by_fraction_flops(config) or 0.0)

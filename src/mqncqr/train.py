@@ -81,9 +81,9 @@ class RunArgs:
     the same update to float rounding. On a CPU, JAX is given that many CPU devices sharing
     its cores, whose programs then run side by side: on 2 cores, 2 make the hopper-sized
     MQN-CQR updates about a third faster, and SAC-sized ones about a quarter slower
-    (docs/performance.md). auto: on a CPU with 2 or more cores, 4 CPU devices for the
-    algorithms measured to gain (MQN-CQR, IQN-CQR) from their update's size on
-    (`auto_batch_devices`), else 1."""
+    (docs/performance.md). auto: on a CPU with 2 or more cores, 4 or 8 CPU devices for the
+    algorithms measured to gain (MQN-CQR, IQN-CQR), by their update's size
+    (`auto_split_devices`), else 1."""
 
     def validate(self) -> None:
         for name in ("steps", "scan_steps", "final_episodes", "checkpoint_every"):
@@ -113,21 +113,33 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
-def auto_cpu_devices(algo: Algorithm) -> int:
-    """The CPU devices `--batch-devices auto` may use for `algo`: the most its `split_batch`
-    steps name, on a machine with 2 or more usable cores; else 1 (extra CPU devices slow the
-    programs that do not use them: 8 made SAC's 37% slower, docs/performance.md)."""
-    if usable_cores() < 2:
+_SPLIT_CACHE: dict = {}
+
+
+def auto_split_devices(algo: Algorithm, config, obs_dim: int, act_dim: int) -> int:
+    """The CPU devices `--batch-devices auto` splits `algo`'s minibatch across on this machine:
+    the devices of the last of its `split_batch` steps that one update's matmul FLOP reach
+    (`cost.update_matmul_flops`, its jaxpr traced on shapes alone) and whose device count
+    the batch divides, with 2 or more usable cores; else 1. It does not start JAX's backend,
+    so the CLI asks JAX for exactly that many CPU devices (extra devices slow a program that
+    runs on one: 4 slowed mqn-cqr-paper's by 8%, 8 SAC's by 37%, docs/performance.md)."""
+    from mqncqr.cost import update_matmul_flops
+
+    if not algo.split_batch or usable_cores() < 2:
         return 1
-    return max([1] + [count for _, count in algo.split_batch])
+    key = (algo.name, algo.split_batch, repr(config), obs_dim, act_dim)
+    if key not in _SPLIT_CACHE:  # the CLI and train_seeds both ask
+        flops = update_matmul_flops(algo, config, obs_dim, act_dim)
+        _SPLIT_CACHE[key] = max([1] + [count for gflop, count in algo.split_batch
+                                       if flops >= gflop * 1e9
+                                       and config.batch_size % count == 0])
+    return _SPLIT_CACHE[key]
 
 
-def request_cpu_devices(count: int | str, algos: tuple = ()) -> None:
-    """Ask JAX for `count` CPU devices (auto: :func:`auto_cpu_devices`, the most `algos` may
-    use), for `batch_devices` on a CPU. Only possible before JAX's first computation (the
-    CLI calls it first thing); later, :func:`batch_mesh` says how many there are."""
-    if count == "auto":
-        count = max([1] + [auto_cpu_devices(algo) for algo in algos])
+def request_cpu_devices(count: int) -> None:
+    """Ask JAX for `count` CPU devices, for `batch_devices` on a CPU (`auto`:
+    :func:`auto_split_devices`). Only possible before JAX's first computation (the CLI calls
+    it first thing); later, :func:`batch_mesh` says how many there are."""
     if count > 1 and jax.config.jax_num_cpu_devices < count:
         try:
             jax.config.update("jax_num_cpu_devices", count)
@@ -136,29 +148,16 @@ def request_cpu_devices(count: int | str, algos: tuple = ()) -> None:
 
 
 def auto_batch_devices(algo: Algorithm, config, obs_dim: int, act_dim: int) -> int:
-    """What `--batch-devices auto` means here: on a CPU backend with 2 or more usable cores,
-    the devices of the last of the algorithm's `split_batch` steps that one update's cost
-    reaches (XLA's count of the lowered update, traced on shapes alone), among the steps
-    whose device count JAX has and the batch divides; else 1. Accelerators get 1: one GPU
-    has nothing to split, and several are unmeasured."""
-    from mqncqr.cost import expected_update_flops
-
-    if not algo.split_batch or jax.default_backend() != "cpu" or usable_cores() < 2:
+    """What `--batch-devices auto` means here: on a CPU backend, :func:`auto_split_devices`,
+    or the largest of the algorithm's reached steps that JAX has the devices for (1 if none;
+    a library caller who made fewer CPU devices gets fewer, not an error). Accelerators get
+    1: one GPU has nothing to split, and several are unmeasured."""
+    if jax.default_backend() != "cpu":
         return 1
-    usable = [(gflop, count) for gflop, count in algo.split_batch
-              if count <= len(jax.devices()) and config.batch_size % count == 0]
-    if not usable:
-        return 1
-    state = jax.eval_shape(lambda key: algo.init(config, obs_dim, act_dim, key),
-                           jax.random.PRNGKey(0))
-    b = config.batch_size
-    batch = Batch(*(jax.ShapeDtypeStruct(shape, jnp.float32) for shape in (
-        (b, obs_dim), (b, act_dim), (b,), (b, obs_dim), (b,))))
-    full_set, flops = expected_update_flops(algo, config, state, batch)
-    flops = flops if flops is not None else full_set  # the median anchor: at most the full set
-    if flops is None:
-        return 1
-    return max([1] + [count for gflop, count in usable if flops >= gflop * 1e9])
+    wanted = auto_split_devices(algo, config, obs_dim, act_dim)
+    have = len(jax.devices())
+    return max([1] + [count for _, count in algo.split_batch if count <= min(wanted, have)
+                      and config.batch_size % count == 0])
 
 
 def batch_mesh(devices: int, batch_size: int) -> jax.sharding.Mesh | None:

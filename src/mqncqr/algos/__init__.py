@@ -22,9 +22,9 @@ class Algorithm:
     quantiles: Callable | None = None  # (config, state, obs, act, fractions) -> [E, ..., N]
     defaults: tuple = ()  # field overrides of config_cls's defaults, as (name, value) pairs
     description: str = ""
-    # `--batch-devices auto` on a CPU: (GFLOP per update, CPU devices) steps, ascending; each
-    # minibatch is split across the devices of the last step the update's size reaches (none
-    # reached, or (): 1 device); measured by scripts/batch_devices_sweep.py
+    # `--batch-devices auto` on a CPU: (matmul GFLOP per update, CPU devices) steps,
+    # ascending; each minibatch is split across the devices of the last step the update's
+    # size reaches (none reached, or (): 1 device); measured by scripts/batch_devices_sweep.py
     split_batch: tuple = ()
 
     def default_config(self):
@@ -36,10 +36,9 @@ class Algorithm:
 # +3% at 0.42 GFLOP per update (pointmass), +43% at 1.55 (two-paths), +20-49% at hopper
 # sizes; 2 -> 4: -10% at 0.42, +22-38% from 1.55 on; 4 -> 8: -13% and -7% at 1.55 and 2.2,
 # +4% at 6.6, +5-15% from 22.8 on. CQL -1% at 13.5, O-RAAC -3% at 4.6, SAC -25% and BC -34%
-# on 2 devices: not split. A step JAX has too few devices for is passed over. Not 8: JAX's 8
-# CPU devices slow a program that runs on one of them (SAC -37%), and the CLI must create
-# them before the update's size is known, so the quick start (1 device) would pay
-SPLIT_MQN_CQR = ((1.0, 2), (1.0, 4))
+# on 2 devices: not split. The sizes are matmul GFLOP by `cost.update_matmul_flops` (90-99%
+# of XLA's count on these updates)
+SPLIT_MQN_CQR = ((1.0, 2), (1.0, 4), (20.0, 8))
 
 ALGORITHMS = {
     "mqn-cqr": Algorithm(
