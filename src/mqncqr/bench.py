@@ -94,16 +94,19 @@ CASES = {
         RELEASED_MQN, penalty="cql", penalty_by_fraction=False).items()), seeds=5,
         scan_steps=4),
 }
-# the same split across 2 and 4 CPU devices (`--batch-devices`; 4 is what `auto` takes for
-# these on a CPU), whose programs run side by side on the cores (one device uses them all).
-# Not 8: a bench naming one makes JAX create 8, which slow the 1-device cases (SAC -37%)
+# the same split across 2, 4 and 8 CPU devices (`--batch-devices`; 8 is what `auto` takes
+# for these on a CPU with 2 or more cores), whose programs run side by side on the cores (one
+# device uses them all)
 for _name in ("mqn-cqr-cql", "mqn-cqr-cql-fast", "mqn-cqr-paper", "mqn-cqr-paper-5seeds"):
-    for _devices in (2, 4):
+    for _devices in (2, 4, 8):
         CASES[f"{_name}-{_devices}dev"] = dataclasses.replace(CASES[_name],
                                                               batch_devices=_devices)
-# what `mqncqr bench` runs without --cases: everything that fits a 24 GiB, 2-core machine
+# what `mqncqr bench` runs without --cases: everything that fits a 24 GiB, 2-core machine,
+# except the -8dev cases: naming one makes JAX create 8 CPU devices for the whole bench,
+# which slow its 1-device cases (SAC -37%, docs/performance.md), so they are run on their own
 TOO_LARGE_FOR_CPU = ("mqn-cqr-cql-5seeds", "mqn-cqr-cql-whole-set-5seeds")
-DEFAULT_CASES = tuple(n for n in CASES if n not in TOO_LARGE_FOR_CPU)
+RUN_ALONE = tuple(n for n in CASES if n.endswith("-8dev"))
+DEFAULT_CASES = tuple(n for n in CASES if n not in TOO_LARGE_FOR_CPU + RUN_ALONE)
 
 
 def matmul_ceiling(size: int = 2048, repeats: int = 5, rounds: int = 3) -> float:

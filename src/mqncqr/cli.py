@@ -250,7 +250,8 @@ def cmd_bench(argv: list[str]) -> int:
     parser.add_argument("--cases", nargs="*", default=list(bench.DEFAULT_CASES),
                         help=f"cases to run, from {', '.join(bench.CASES)} (default: all "
                         f"but {' and '.join(bench.TOO_LARGE_FOR_CPU)}, which need "
-                        "tens of GB)")
+                        "tens of GB, and the -8dev cases, best run on their own: their 8 "
+                        "CPU devices slow the 1-device cases)")
     parser.add_argument("--scan-steps", type=int, default=None,
                         help="updates per compiled call (default: each case's own)")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per case")
