@@ -105,7 +105,7 @@ def test_batch_mesh_refuses_what_it_cannot_split():
         batch_mesh(2, 33)
     with pytest.raises(ValueError, match="needs 5 cpu devices but JAX has 4.*jax_num_cpu_devices"):
         batch_mesh(5, 5 * 2)
-    for bad in (0, "two", 1.5):
+    for bad in (0, "two", 1.5, True):
         with pytest.raises(ValueError, match="--batch-devices must be a positive integer or auto"):
             RunArgs(batch_devices=bad).validate()
 

@@ -343,7 +343,7 @@ def cmd_plot(argv: list[str]) -> int:
 
 
 def cmd_compare(argv: list[str]) -> int:
-    from mqncqr.algos import ALGORITHMS, ALIASES
+    from mqncqr.algos import ALGORITHMS, ALIASES, get_algorithm
     from mqncqr.compare import compare, results_markdown
     from mqncqr.train import RunArgs, request_cpu_devices
 
@@ -363,8 +363,8 @@ def cmd_compare(argv: list[str]) -> int:
     parser.add_argument("--out", required=True, help="folder for the runs and the results")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
-    known = [ALGORITHMS[ALIASES.get(n.lower(), n.lower())] for n in args.algos
-             if ALIASES.get(n.lower(), n.lower()) in ALGORITHMS]  # compare() names the rest
+    known = [get_algorithm(n) for n in args.algos if n.lower() in ALGORITHMS
+             or n.lower() in ALIASES]  # compare() names the rest
     if any(algo.split_batch for algo in known):  # the runs' auto, before JAX starts: 2, the
         request_cpu_devices(2)  # count measured not to slow the runs that use one device
     results = compare(args.algos, args.dataset, args.risk, args.seeds, args.steps, args.out,

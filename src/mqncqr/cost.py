@@ -1,5 +1,6 @@
-"""FLOP of one training update, from XLA's cost analysis (for `mqncqr bench` and for the
-choice of `--batch-devices auto`)."""
+"""FLOP of one training update: XLA's cost analysis of the lowered update (`mqncqr bench`),
+and the matmuls of its jaxpr traced on shapes alone, which leaves JAX's backend unstarted
+(the choice of `--batch-devices auto`, made before JAX's CPU devices are created)."""
 
 from __future__ import annotations
 
@@ -13,25 +14,25 @@ from mqncqr.algos.mqn_cqr import penalty_in_prediction
 from mqncqr.data.dataset import Batch
 
 
-def update_cost(algo, config, state, batch, key) -> dict | None:
-    """XLA's cost analysis of one update, lowered but not optimised ("flops", "bytes
-    accessed": every op's inputs and outputs, before fusion); None where the backend gives
-    none. `state` and `batch` may be arrays or `jax.ShapeDtypeStruct`s."""
+def update_flops(algo, config, state, batch, key) -> float | None:
+    """FLOP of one update from XLA's cost analysis of the lowered (unoptimised) program."""
     try:
         lowered = jax.jit(lambda s, b, k: algo.update(config, s, b, k)).lower(state, batch, key)
         cost = lowered.cost_analysis()
         if isinstance(cost, list | tuple):
             cost = cost[0]
-        return {"flops": float(cost["flops"]),
-                "bytes accessed": float(cost.get("bytes accessed", 0.0))}
+        return float(cost["flops"])
     except Exception:  # cost analysis is best effort across backends
         return None
 
 
-def update_flops(algo, config, state, batch, key) -> float | None:
-    """FLOP of one update from XLA's cost analysis of the lowered (unoptimised) program."""
-    cost = update_cost(algo, config, state, batch, key)
-    return None if cost is None else cost["flops"]
+def _full_set_config(config):
+    """The equivalent program without loops or blocks over the batch, which a cost count
+    sees whole (a loop body is counted once by XLA, a while loop's trip count by nobody)."""
+    if not hasattr(config, "penalty_by_fraction"):
+        return config
+    return dataclasses.replace(config, penalty_chunks=1, penalty_by_fraction=False,
+                               critic_batch_blocks=1)
 
 
 def penalty_column_flops(config) -> float:
@@ -69,11 +70,7 @@ def expected_update_flops(algo, config, state, batch) -> tuple[float | None, flo
     recomputation is not counted; the by-fraction loop's difference is added); so are the
     critic's blocks of the batch, counted as the whole batch at once: the same work, since
     each block's gradient is computed with its value, nothing recomputed."""
-    flops_config = config
-    if hasattr(config, "penalty_by_fraction"):
-        flops_config = dataclasses.replace(config, penalty_chunks=1, penalty_by_fraction=False,
-                                           critic_batch_blocks=1)
-    full_set = update_flops(algo, flops_config, state, batch, jax.random.PRNGKey(0))
+    full_set = update_flops(algo, _full_set_config(config), state, batch, jax.random.PRNGKey(0))
     loop = by_fraction_flops(config)
     return full_set, None if full_set is None or loop is None else full_set + loop
 
@@ -111,10 +108,7 @@ def update_matmul_flops(algo, config, obs_dim: int, act_dim: int) -> float:
     must be set before. The by-fraction penalty is counted as in `expected_update_flops`
     (its full-set program plus the loop's expected difference; the median anchor, whose
     trip count has no closed form, as the full set)."""
-    flops_config = config
-    if hasattr(config, "penalty_by_fraction"):
-        flops_config = dataclasses.replace(config, penalty_chunks=1, penalty_by_fraction=False,
-                                           critic_batch_blocks=1)
+    flops_config = _full_set_config(config)
     key = jax.ShapeDtypeStruct((2,), jnp.uint32)
     state = jax.eval_shape(lambda k: algo.init(flops_config, obs_dim, act_dim, k), key)
     b = config.batch_size

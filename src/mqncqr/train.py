@@ -100,7 +100,8 @@ class RunArgs:
         if self.dataset_size is not None and self.dataset_size < 1:
             raise ValueError(f"--dataset-size must be positive, got {self.dataset_size}")
         if self.batch_devices != "auto" and (
-                not isinstance(self.batch_devices, int) or self.batch_devices < 1):
+                not isinstance(self.batch_devices, int) or isinstance(self.batch_devices, bool)
+                or self.batch_devices < 1):
             raise ValueError(f"--batch-devices must be a positive integer or auto, got "
                              f"{self.batch_devices!r}")
 
