@@ -106,6 +106,9 @@ def main():
                         help="set glibc's mmap and trim thresholds first (tune_malloc)")
     parser.add_argument("--json", help="write the timings here")
     args = parser.parse_args()
+    from mqncqr.train import request_cpu_devices  # here: older trees lack it (commit_ab.py)
+
+    request_cpu_devices(bench.CASES[args.case].batch_devices)  # a -Ndev case's N
     result = run(args.case, args.ks, args.calls, args.tune_malloc)
     if args.json:
         write_json_atomic(args.json, result)

@@ -15,6 +15,9 @@ script traces the very program `mqncqr bench` times (K updates in one `lax.scan`
 * the ops that took the most time, with the FLOP of the matmuls XLA fused into them
   (counted once per op, not per loop iteration).
 
+* the share of the traced time during which 0, 1, 2, ... ops were running at once, over all
+  threads (a -Ndev case runs each device's program beside the others').
+
     python scripts/trace_update.py --case mqn-cqr-paper --json docs/results/trace_mqn_cqr_paper.json
 """
 
@@ -33,7 +36,7 @@ import jax
 
 from mqncqr import bench
 from mqncqr.io import write_json_atomic
-from mqncqr.train import make_train_chunk
+from mqncqr.train import batch_mesh, make_train_chunk, replicated, request_cpu_devices
 
 PASSES = ("td_target", "prediction", "penalty", "actor_risk", "diagnostics")
 
@@ -73,12 +76,28 @@ def _pass_of(op_name: str) -> tuple[str, str]:
     return scope, "backward" if "transpose(" in op_name else "forward"
 
 
+def concurrency(spans: list[tuple[int, int]]) -> dict:
+    """Of the time between the first op's start and the last op's end, the fraction during
+    which 0, 1, 2, ... ops were running (spans: (start_ns, end_ns) of every op, any thread)."""
+    edges = sorted([(start, 1) for start, _ in spans] + [(end, -1) for _, end in spans])
+    share, running = collections.Counter(), 0
+    for (t, step), (t_next, _) in zip(edges[:-1], edges[1:], strict=True):
+        running += step
+        if t_next > t:
+            share[running] += t_next - t
+    total = sum(share.values()) or 1
+    return {str(n): share[n] / total for n in sorted(share)}
+
+
 def trace(case_name: str, calls: int = 3, top: int = 25) -> dict:
     case = bench.CASES[case_name]
     if case.seeds > 1:
         raise ValueError(f"{case_name}: trace a single-seed case")
+    request_cpu_devices(case.batch_devices)
     algo, config, state, data = bench.setup(case)
-    chunk = make_train_chunk(algo, config, case.scan_steps, None)
+    mesh = batch_mesh(case.batch_devices, config.batch_size)
+    state, data = replicated((state, data), mesh)
+    chunk = make_train_chunk(algo, config, case.scan_steps, None, mesh)
     key = jax.random.PRNGKey(1)
     hlo = chunk.lower(state, data, key).compile().as_text()
     state, metrics = chunk(state, data, key)  # warm-up
@@ -92,7 +111,7 @@ def trace(case_name: str, calls: int = 3, top: int = 25) -> dict:
             wall = time.perf_counter() - start
         path = glob.glob(f"{folder}/**/*.xplane.pb", recursive=True)[0]
         profile = jax.profiler.ProfileData.from_file(path)
-        per_op = collections.Counter()
+        per_op, spans, threads = collections.Counter(), [], set()
         for plane in profile.planes:
             for line in plane.lines:
                 if "XLAEigen" not in line.name and "PjRtCpuClient" not in line.name:
@@ -101,6 +120,8 @@ def trace(case_name: str, calls: int = 3, top: int = 25) -> dict:
                     if not event.name.startswith(("ThunkExecutor", "end:", "Threadpool",
                                                   "SlinkyThreadPool")):
                         per_op[event.name] += event.duration_ns
+                        spans.append((event.start_ns, event.start_ns + event.duration_ns))
+                        threads.add(line.name)
     updates = calls * case.scan_steps
     instructions, shapes = _instructions(hlo), _shapes(hlo)
     groups = collections.Counter()
@@ -114,10 +135,14 @@ def trace(case_name: str, calls: int = 3, top: int = 25) -> dict:
         ops.append({"op": name, "ms_per_update": ms, "op_name": op_name,
                     "fused_matmul_gflop_once": _dot_flops(body or line, shapes) / 1e9})
     in_flight = sum(per_op.values()) / 1e9 / wall
-    return {"case": case_name, "config": dataclasses.asdict(config), "updates": updates,
+    return {"case": case_name, "batch_devices": case.batch_devices,
+            "config": dataclasses.asdict(config), "updates": updates,
             "wall_ms_per_update": wall / updates * 1e3,
             "op_ms_per_update": sum(groups.values()),
             "ops_in_flight_on_average": in_flight,
+            # the share of the traced span with 0, 1, 2, ... ops running, and on how many
+            # threads ops ran (with several devices, each device's ops on threads of its own?)
+            "ops_running_share": concurrency(spans), "op_threads": len(threads),
             "by_pass_ms_per_update": dict(sorted(groups.items(), key=lambda kv: -kv[1])),
             "top_ops": ops[:top], "machine": bench.machine()}
 
@@ -132,7 +157,10 @@ def main():
     result = trace(args.case, args.calls, args.top)
     print(f"{args.case}: {result['wall_ms_per_update']:.0f} ms per update (wall), "
           f"{result['op_ms_per_update']:.0f} ms of op time, "
-          f"{result['ops_in_flight_on_average']:.2f} ops in flight on average")
+          f"{result['ops_in_flight_on_average']:.2f} ops in flight on average, on "
+          f"{result['op_threads']} threads")
+    print("  share of the time with N ops running: " + ", ".join(
+        f"{n}: {share:.0%}" for n, share in result["ops_running_share"].items()))
     for group, ms in result["by_pass_ms_per_update"].items():
         print(f"  {group:24s} {ms:7.1f} ms  {100 * ms / result['op_ms_per_update']:5.1f}%")
     print("top ops (time per update; fused matmul GFLOP counted once per op):")

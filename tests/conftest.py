@@ -36,9 +36,11 @@ for _name, _value in _CACHE_SETTINGS.items():
 
 # four CPU devices, so that a minibatch split across 2 and across 4 (`batch_devices`, whose
 # `auto` takes 4 or 8 on a CPU) is tested in this process; every other program runs on the
-# first, as it would without them
-jax.config.update("jax_num_cpu_devices", 4)
-os.environ["JAX_NUM_CPU_DEVICES"] = "4"  # and in the processes a test starts (the same cache)
+# first, as it would without them. (8 would slow the suite's 1-device programs, so the split
+# across 8 is tested in a pytest process of its own, which sets MQNCQR_TEST_CPU_DEVICES.)
+CPU_DEVICES = int(os.environ.get("MQNCQR_TEST_CPU_DEVICES", "4"))
+jax.config.update("jax_num_cpu_devices", CPU_DEVICES)
+os.environ["JAX_NUM_CPU_DEVICES"] = str(CPU_DEVICES)  # and in the processes a test starts
 
 
 @pytest.fixture(autouse=True)

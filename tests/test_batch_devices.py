@@ -70,10 +70,17 @@ CASES = {
 }
 
 
-# 4 devices for the paper path (auto takes 4 or 8 on a CPU), 2 for the others
-@pytest.mark.parametrize("name, devices", [(name, 4 if name == "mqn-cqr-paper-blocked" else 2)
-                                           for name in CASES])
+# 4 devices for the paper path (auto takes 4 or 8 on a CPU), 2 for the others; 8 (auto's
+# choice at hopper sizes: 4 states of the 32 per device, blocks of one state) only in a
+# process with 8 devices (test_the_split_across_eight_devices_in_a_process_of_its_own)
+SPLITS = [(name, 4 if name == "mqn-cqr-paper-blocked" else 2) for name in CASES]
+SPLITS.append(("mqn-cqr-paper-blocked", 8))
+
+
+@pytest.mark.parametrize("name, devices", SPLITS)
 def test_a_batch_split_across_devices_gives_the_one_device_updates(name, devices, monkeypatch):
+    if devices > len(jax.devices()):
+        pytest.skip(f"{devices} devices: run in a process of its own (the next test)")
     monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)  # blocks of the tiny batch: 4 of 8
     monkeypatch.setattr(networks, "BLOCK_MIN_ELEMENTS", 1)
     algo_name, overrides, seeds = CASES[name]
@@ -96,6 +103,18 @@ def test_a_batch_split_across_devices_gives_the_one_device_updates(name, devices
         np.testing.assert_allclose(split_metrics[key], one_metrics[key], rtol=1e-3, atol=1e-4,
                                    err_msg=key)
     assert int(np.max(np.asarray(split_state.step))) == UPDATES * CALLS
+
+
+def test_the_split_across_eight_devices_in_a_process_of_its_own():
+    """The 8-device case of the test above, in a pytest process whose JAX has 8 CPU devices
+    (this one has conftest's 4: JAX's device count is fixed once it starts)."""
+    selected = (f"{__file__}::test_a_batch_split_across_devices_gives_the_one_device_updates"
+                "[mqn-cqr-paper-blocked-8]")
+    env = dict(os.environ, MQNCQR_TEST_CPU_DEVICES="8")
+    done = subprocess.run([sys.executable, "-m", "pytest", "-o", "addopts=", "-q", "-p",
+                           "no:cacheprovider", "-rs", selected], env=env, capture_output=True,
+                          text=True, timeout=600, cwd=os.path.dirname(__file__))
+    assert done.returncode == 0 and "1 passed" in done.stdout, done.stdout[-3000:]
 
 
 def test_batch_mesh_refuses_what_it_cannot_split():

@@ -71,6 +71,40 @@ def test_bench_refuses_a_case_needing_more_devices_than_jax_has(capsys, monkeypa
     assert_one_line_error(code, err, "['sac-wide']", f"{have} cpu device(s)")
 
 
+def test_bench_measures_the_bf16_ceiling_only_for_bf16_cases(capsys, monkeypatch, tmp_path):
+    """The CLI's plumbing, with the timings faked (speed is the benchmark's, not a test's):
+    a bf16 case gets its fraction of the bf16 ceiling, measured only when one is named."""
+    from mqncqr import bench
+
+    real_ceiling, measured = bench.matmul_ceiling, []
+
+    def ceiling(dtype="float32", **_):
+        measured.append(dtype)
+        return 100.0 if dtype == "float32" else 400.0
+
+    monkeypatch.setattr(bench, "matmul_ceiling", ceiling)
+    monkeypatch.setattr(bench, "memory_bandwidth", lambda megabytes: 10.0)
+    monkeypatch.setattr(bench, "bench_case", lambda name, case, *a: {
+        "name": name, "updates_per_s": 2.0, "gflop_per_update": 20.0, "achieved_gflops": 40.0,
+        "peak_memory_mb": 1.0, "call_updates_per_s": [2.0]})
+    out = tmp_path / "b.json"
+    assert run_cli(["bench", "--cases", "sac", "--json", str(out)], capsys)[0] == 0
+    assert measured == ["float32"]
+    assert json.loads(out.read_text())["machine"]["ceiling_bf16_gflops"] is None
+    measured.clear()
+    code, printed, _ = run_cli(["bench", "--cases", "mqn-cqr-paper", "mqn-cqr-paper-bf16",
+                                "--json", str(out)], capsys)
+    assert code == 0 and measured == ["float32", "bfloat16"]
+    assert "bf16 matmul ceiling (fp32 result): 400.0 GFLOP/s" in printed
+    assert "= 40% of ceiling (10% of the bf16 one)" in printed
+    saved = json.loads(out.read_text())
+    assert saved["machine"]["ceiling_bf16_gflops"] == 400.0
+    fp32, bf16 = saved["results"]
+    assert fp32["fraction_of_ceiling"] == bf16["fraction_of_ceiling"] == 0.4
+    assert "fraction_of_bf16_ceiling" not in fp32 and bf16["fraction_of_bf16_ceiling"] == 0.1
+    assert real_ceiling(size=64, repeats=1, rounds=1, dtype="bfloat16") > 0  # it runs
+
+
 @pytest.mark.parametrize("presets, risk", [
     ([], "cvar:0.1"),  # the front door is risk-averse
     (["--preset", "released"], "cvar:0.1"),  # a preset that says nothing of the risk

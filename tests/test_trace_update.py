@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import collections
 import importlib.util
 import pathlib
 
 import jax
 import jax.numpy as jnp
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from mqncqr.algos import mqn_cqr
 
@@ -47,3 +50,16 @@ def test_every_pass_of_the_update_carries_its_named_scope():
         state, batch, jax.random.PRNGKey(1)).as_text(debug_info=True)  # op names kept
     for scope in trace_update.PASSES:
         assert f"{scope}/" in hlo or f"({scope})" in hlo, scope
+
+
+@given(st.lists(st.tuples(st.integers(0, 40), st.integers(1, 10)), min_size=1, max_size=8))
+def test_concurrency_is_the_share_of_time_with_n_ops_running(starts_and_lengths):
+    """Against counting the running ops at every unit of time (integer spans)."""
+    spans = [(start, start + length) for start, length in starts_and_lengths]
+    first, last = min(s for s, _ in spans), max(e for _, e in spans)
+    counts = collections.Counter(sum(s <= t < e for s, e in spans) for t in range(first, last))
+    expected = {str(n): c / (last - first) for n, c in counts.items()}
+    got = trace_update.concurrency(spans)
+    assert set(got) == set(expected) and abs(sum(got.values()) - 1) < 1e-12
+    for n, share in expected.items():
+        assert got[n] == pytest.approx(share)

@@ -49,6 +49,10 @@ class Case:
     # > 1: each minibatch split across this many devices (`--batch-devices`)
     batch_devices: int = 1
 
+    @property
+    def matmul_dtype(self) -> str:
+        return dict(self.overrides).get("matmul_dtype", "float32")
+
 
 CASES = {
     # the released code's settings: hopper sizes, batch 256, N = N' = 32, hidden 256,
@@ -101,6 +105,10 @@ for _name in ("mqn-cqr-cql", "mqn-cqr-cql-fast", "mqn-cqr-paper", "mqn-cqr-paper
     for _devices in (2, 4, 8):
         CASES[f"{_name}-{_devices}dev"] = dataclasses.replace(CASES[_name],
                                                               batch_devices=_devices)
+# and the bf16 variants at 8 devices: on a CPU with AMX, bf16 matmuls run at about 4x the
+# fp32 rate; does that survive the split, where the elementwise work is most of the update?
+for _name in ("mqn-cqr-cql-bf16", "mqn-cqr-cql-fast-bf16", "mqn-cqr-paper-bf16"):
+    CASES[f"{_name}-8dev"] = dataclasses.replace(CASES[_name], batch_devices=8)
 # what `mqncqr bench` runs without --cases: everything that fits a 24 GiB, 2-core machine,
 # except the -8dev cases: naming one makes JAX create 8 CPU devices for the whole bench,
 # which slow its 1-device cases (SAC -37%, docs/performance.md), so they are run on their own
@@ -109,12 +117,15 @@ RUN_ALONE = tuple(n for n in CASES if n.endswith("-8dev"))
 DEFAULT_CASES = tuple(n for n in CASES if n not in TOO_LARGE_FOR_CPU + RUN_ALONE)
 
 
-def matmul_ceiling(size: int = 2048, repeats: int = 5, rounds: int = 3) -> float:
-    """GFLOP/s of a large fp32 matmul on this machine (the roofline for dense work): the best
+def matmul_ceiling(size: int = 2048, repeats: int = 5, rounds: int = 3,
+                   dtype: str = "float32") -> float:
+    """GFLOP/s of a large matmul on this machine (the roofline for dense work): the best
     of `rounds` rounds of `repeats` products, since a VM's slow moments would otherwise lower
-    the roofline and raise every fraction of it (one session's consecutive rounds: 175-249)."""
-    a = jax.random.normal(jax.random.PRNGKey(0), (size, size), jnp.float32)
-    f = jax.jit(lambda x: x @ x)
+    the roofline and raise every fraction of it (one session's consecutive rounds: 175-249).
+    `dtype` "bfloat16": bf16 inputs with an fp32 result, as `--matmul-dtype bfloat16` runs
+    the critic's matmuls."""
+    a = jax.random.normal(jax.random.PRNGKey(0), (size, size), jnp.float32).astype(dtype)
+    f = jax.jit(lambda x: jnp.matmul(x, x, preferred_element_type=jnp.float32))
     f(a).block_until_ready()
     best = 0.0
     for _ in range(rounds):

@@ -279,6 +279,10 @@ def cmd_bench(argv: list[str]) -> int:
         args.cases = [c for c in args.cases if c not in split]
     ceiling = bench.matmul_ceiling()
     print(f"fp32 matmul ceiling: {ceiling:.1f} GFLOP/s")
+    bf16_ceiling = None  # the roofline of the -bf16 cases' matmuls, measured where they run
+    if any(bench.CASES[name].matmul_dtype == "bfloat16" for name in args.cases):
+        bf16_ceiling = bench.matmul_ceiling(dtype="bfloat16")
+        print(f"bf16 matmul ceiling (fp32 result): {bf16_ceiling:.1f} GFLOP/s")
     # elementwise work is bound by memory traffic: in cache (4 MB) or main memory (256 MB)
     bandwidth = {"in_cache_4mb": bench.memory_bandwidth(4),
                  "main_memory_256mb": bench.memory_bandwidth(256)}
@@ -289,10 +293,14 @@ def cmd_bench(argv: list[str]) -> int:
         row = bench.bench_case(name, bench.CASES[name], args.scan_steps, args.repeats)
         gf = row["gflop_per_update"]
         row["fraction_of_ceiling"] = None if gf is None else row["achieved_gflops"] / ceiling
+        if bf16_ceiling and bench.CASES[name].matmul_dtype == "bfloat16" and gf is not None:
+            row["fraction_of_bf16_ceiling"] = row["achieved_gflops"] / bf16_ceiling
         results.append(row)
         share = "" if gf is None else (f", {gf:.2f} GFLOP/update, {row['achieved_gflops']:.1f}"
                                        f" GFLOP/s = {row['fraction_of_ceiling']:.0%} of "
                                        "ceiling")
+        if "fraction_of_bf16_ceiling" in row:
+            share += f" ({row['fraction_of_bf16_ceiling']:.0%} of the bf16 one)"
         memory = "" if row["peak_memory_mb"] is None else f", peak {row['peak_memory_mb']:.0f} MB"
         calls = row["call_updates_per_s"]
         spread = f" (calls {min(calls):.2f}-{max(calls):.2f})" if len(calls) > 1 else ""
@@ -301,6 +309,7 @@ def cmd_bench(argv: list[str]) -> int:
         if args.json:  # written after every case: a long benchmark loses nothing
             write_json_atomic(args.json, {"machine": dict(bench.machine(),
                                                           ceiling_gflops=ceiling,
+                                                          ceiling_bf16_gflops=bf16_ceiling,
                                                           memory_gbps=bandwidth),
                                           "results": results})
     return 0
