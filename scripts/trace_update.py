@@ -15,8 +15,9 @@ script traces the very program `mqncqr bench` times (K updates in one `lax.scan`
 * the ops that took the most time, with the FLOP of the matmuls XLA fused into them
   (counted once per op, not per loop iteration).
 
-* the share of the traced time during which 0, 1, 2, ... ops were running at once, over all
-  threads (a -Ndev case runs each device's program beside the others').
+* the share of the traced time during which 0, 1, 2, ... ops were doing work at once, over
+  all threads (a -Ndev case runs each device's program beside the others'; loops that
+  contain other ops and the collectives' waits are not counted as work).
 
     python scripts/trace_update.py --case mqn-cqr-paper --json docs/results/trace_mqn_cqr_paper.json
 """
@@ -89,6 +90,12 @@ def concurrency(spans: list[tuple[int, int]]) -> dict:
     return {str(n): share[n] / total for n in sorted(share)}
 
 
+# events that span other ops or a wait rather than work of their own: a split program's loops
+# run their bodies inside the loop's event, and its collectives wait for the other devices
+NOT_WORK = re.compile(r"^(while|conditional|call)\.|^(Rendezvous|Wait)\b|^(all-reduce|"
+                      r"collective-permute|all-gather|reduce-scatter)")
+
+
 def trace(case_name: str, calls: int = 3, top: int = 25) -> dict:
     case = bench.CASES[case_name]
     if case.seeds > 1:
@@ -120,8 +127,9 @@ def trace(case_name: str, calls: int = 3, top: int = 25) -> dict:
                     if not event.name.startswith(("ThunkExecutor", "end:", "Threadpool",
                                                   "SlinkyThreadPool")):
                         per_op[event.name] += event.duration_ns
-                        spans.append((event.start_ns, event.start_ns + event.duration_ns))
-                        threads.add(line.name)
+                        if not NOT_WORK.search(event.name):
+                            spans.append((event.start_ns, event.start_ns + event.duration_ns))
+                            threads.add(line.name)
     updates = calls * case.scan_steps
     instructions, shapes = _instructions(hlo), _shapes(hlo)
     groups = collections.Counter()
@@ -140,8 +148,8 @@ def trace(case_name: str, calls: int = 3, top: int = 25) -> dict:
             "wall_ms_per_update": wall / updates * 1e3,
             "op_ms_per_update": sum(groups.values()),
             "ops_in_flight_on_average": in_flight,
-            # the share of the traced span with 0, 1, 2, ... ops running, and on how many
-            # threads ops ran (with several devices, each device's ops on threads of its own?)
+            # the share of the traced span with 0, 1, 2, ... ops doing work (NOT_WORK left
+            # out), and on how many threads such ops ran
             "ops_running_share": concurrency(spans), "op_threads": len(threads),
             "by_pass_ms_per_update": dict(sorted(groups.items(), key=lambda kv: -kv[1])),
             "top_ops": ops[:top], "machine": bench.machine()}

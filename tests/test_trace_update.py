@@ -63,3 +63,12 @@ def test_concurrency_is_the_share_of_time_with_n_ops_running(starts_and_lengths)
     assert set(got) == set(expected) and abs(sum(got.values()) - 1) < 1e-12
     for n, share in expected.items():
         assert got[n] == pytest.approx(share)
+
+
+@pytest.mark.parametrize("name, work", [
+    ("while.1558", False), ("conditional.3", False), ("Rendezvous", False),
+    ("Wait: pending_threads=1/2", False), ("all-reduce.222", False),
+    ("collective-permute.176", False), ("ynn_fusion.29", True), ("dot.521", True),
+    ("cosine_bitcast_fusion.1", True), ("while_fusion", True)])
+def test_not_work_leaves_out_containers_and_waits(name, work):
+    assert (trace_update.NOT_WORK.search(name) is None) == work
