@@ -143,6 +143,14 @@ def test_a_diverging_run_stops_with_one_line_that_says_what_is_kept(tmp_path, ca
     (["train", "--resume", "--out", "x", "--steps", "0"], "--steps must be positive"),
     (["bench", "--cases"], "at least one case"),
     (["bench", "--cases", "sac", "--json", "/nonexistent/dir/b.json"], "not a writable"),
+    (["train", "--dataset"], "argument --dataset: expected one argument"),  # first pass too
+    (["train", "--critic-lr", "inf"], "critic_lr=inf must be a finite number"),
+    (["train", "--kappa", "nan"], "kappa=nan must be a finite number"),
+    (["train", "--penalty", "cql", "--min-z-weight", "-5"], "min_z_weight=-5.0 must be >= 0"),
+    (["train", "--dataset-seed", "-1"], "--dataset-seed must lie in [0, 2**32)"),
+    (["evaluate", "x", "--seed", "-1"], "argument --seed: must be an integer in [0, 2**32)"),
+    (["relabel", "x.hdf5", "--task", "hopper", "--seed", "-3", "--out", "y.hdf5"],
+     "argument --seed: must be an integer in [0, 2**32), got '-3'"),
 ])
 def test_more_bad_arguments_exit_2_with_one_line_before_any_work(argv, needle, tmp_path,
                                                                  capsys):
@@ -154,14 +162,26 @@ def test_more_bad_arguments_exit_2_with_one_line_before_any_work(argv, needle, t
 
 
 def test_seeds_are_all_checked_before_any_directory_is_made(tmp_path, capsys):
+    """--seeds' OUT is refused when not empty, as a single run's (not into a finished run,
+    nor beside other seeds' runs), and the library checks every seed's directory first."""
     root = tmp_path / "five"
     (root / "seed6").mkdir(parents=True)
     (root / "seed6" / "keep.txt").write_text("keep")
     code, _, err = run_cli(["train", "--seeds", "5", "6", "--steps", "10", "--out", str(root),
                             *TINY], capsys)
-    assert_one_line_error(code, err, "seed6 exists and is not empty")
+    assert_one_line_error(code, err, f"{root} exists and is not empty")
     assert sorted(p.name for p in root.iterdir()) == ["seed6"]  # no seed5/ left behind
     assert (root / "seed6" / "keep.txt").read_text() == "keep"
+    from mqncqr.algos import get_algorithm
+    from mqncqr.tasks import get_task
+    from mqncqr.train import RunArgs, train_seeds
+
+    algo, task = get_algorithm("bc"), get_task("two-paths")
+    runs = [RunArgs(algo="bc", dataset="two-paths", seed=s) for s in (5, 6)]
+    with pytest.raises(ValueError, match="seed6 exists and is not empty"):
+        train_seeds(algo, algo.default_config(), runs, task.make_dataset(100, 0), task,
+                    [root / "seed5", root / "seed6"])
+    assert sorted(p.name for p in root.iterdir()) == ["seed6"]
 
 
 def test_a_corrupt_json_file_is_named_in_the_error(tmp_path, capsys):

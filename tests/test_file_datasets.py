@@ -112,6 +112,27 @@ def test_malformed_metadata_is_refused_by_train_and_relabel(tmp_path, capsys):
     assert _digest(path) == before and not (tmp_path / "r.hdf5").exists()
 
 
+@pytest.mark.parametrize("task", ["walker2d", "nonsense"])
+def test_a_risky_task_in_the_metadata_that_is_not_the_env_s_is_refused_first(
+        relabelled, task, tmp_path, capsys):
+    """The evaluation env comes from the metadata's stochastic.task: one of another env (the
+    policy's widths would not fit it) is refused before training, naming file and key."""
+    _, _, out = relabelled
+    path = tmp_path / "hopper_other-task.hdf5"
+    path.write_bytes(out.read_bytes())
+    with h5py.File(path, "a") as f:
+        meta = json.loads(f.attrs[METADATA_ATTR])
+        meta["stochastic"]["task"] = task
+        f.attrs[METADATA_ATTR] = json.dumps(meta)
+    run = tmp_path / "run"
+    assert main(["train", "--algo", "bc", "--dataset", str(path), "--steps", "2",
+                 "--out", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert str(path) in err and f"stochastic.task {task!r}" in err and "Hopper-v5" in err
+    assert not run.exists()
+
+
 def test_train_on_a_relabelled_file_evaluates_on_the_risky_env(relabelled, capsys):
     root, _, out = relabelled
     run = root / "run"

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import hashlib
+import os
+import stat
 import warnings
 
 import h5py
@@ -86,6 +88,9 @@ def test_project_file_round_trip_keeps_metadata_and_never_overwrites(tmp_path):
         save_hdf5(path, arrays, meta)
     assert _digest(path) == before
     assert not list(tmp_path.glob(".*.tmp"))
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask  # as open() makes it, not 0600
 
 
 def _bad_files(tmp_path):

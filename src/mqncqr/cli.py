@@ -76,6 +76,17 @@ def _tyro_cli(command, argv: list[str], prog: str, description: str):
     return parsed
 
 
+def _seed(text: str) -> int:
+    """argparse type of a --seed: an integer in [0, 2**32), as NumPy's and JAX's seeds."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2**32), got {text!r}")
+    return value
+
+
 def _fail(message: str) -> int:
     print(f"mqncqr: error: {message}", file=sys.stderr)
     return 2
@@ -85,13 +96,13 @@ def cmd_train(argv: list[str]) -> int:
     from mqncqr.algos import get_algorithm
     from mqncqr.algos.presets import PRESETS, apply_presets
     from mqncqr.tasks import get_task
-    from mqncqr.train import RunArgs, request_cpu_devices, train, train_seeds
+    from mqncqr.train import RunArgs, check_run_dir, request_cpu_devices, train, train_seeds
 
     if "--resume" in argv:
         return _resume(argv)
     # First pass: algorithm, dataset and presets decide the defaults the full parser shows.
     # Order: algorithm defaults -> the task's defaults -> presets -> explicit flags.
-    pre = argparse.ArgumentParser(add_help=False)
+    pre = _Parser(prog="mqncqr train", add_help=False)  # its errors as one line too
     pre.add_argument("--algo", default=RunArgs.algo)
     pre.add_argument("--dataset", default=RunArgs.dataset)
     pre.add_argument("--preset", nargs="*", default=[])
@@ -132,6 +143,7 @@ def cmd_train(argv: list[str]) -> int:
         return 0
     root = Path(run.out) if run.out else Path("runs") / (
         f"{_label(run.dataset)}-{algo.name}-{risk}-seeds{'-'.join(map(str, run.seeds))}-{stamp}")
+    check_run_dir(root)  # as a single run's --out: not into a finished run or other seeds'
     runs = [dataclasses.replace(run, seed=s, seeds=(), out=str(root / f"seed{s}"))
             for s in run.seeds]
     _, summaries = train_seeds(algo, config, runs, dataset, task, [r.out for r in runs])
@@ -324,7 +336,7 @@ def cmd_evaluate(argv: list[str]) -> int:
                                      description="Evaluate a run's policy (SPEC 5 metrics).")
     parser.add_argument("run_dir", help="a run directory written by `mqncqr train`")
     parser.add_argument("--episodes", type=int, default=100, help="evaluation episodes")
-    parser.add_argument("--seed", type=int, default=None, help="episode seed")
+    parser.add_argument("--seed", type=_seed, default=None, help="episode seed")
     parser.add_argument("--checkpoint", default="last", choices=("last", "best"),
                         help="which checkpoint: the last state or the best evaluated one")
     args = parser.parse_args(argv)
@@ -400,7 +412,7 @@ def cmd_collect(argv: list[str]) -> int:
     parser.add_argument("--size", type=int, default=1_000_000, help="transitions (default 1M; "
                         "medium-replay is the SAC buffer up to the medium policy instead)")
     parser.add_argument("--out", required=True, help="output HDF5 file (never overwritten)")
-    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--seed", type=_seed, default=d.seed)
     parser.add_argument("--sac-steps", type=int, default=d.train_steps,
                         help="environment steps of SAC training")
     parser.add_argument("--start-steps", type=int, default=d.start_steps)
@@ -437,7 +449,7 @@ def cmd_relabel(argv: list[str]) -> int:
     parser.add_argument("path", help="input D4RL-format or project HDF5 file")
     parser.add_argument("--task", required=True, choices=TASKS)
     parser.add_argument("--variant", default="official", choices=VARIANTS)
-    parser.add_argument("--seed", type=int, default=0, help="seed of the penalty draws")
+    parser.add_argument("--seed", type=_seed, default=0, help="seed of the penalty draws")
     parser.add_argument("--out", required=True, help="output HDF5 file (must not exist)")
     args = parser.parse_args(argv)
     src, out = Path(args.path), Path(args.out)
@@ -507,8 +519,12 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(f"unknown command {command!r}; choose one of {', '.join(COMMANDS)}")
     try:
         return COMMANDS[command](rest)
-    except (CliError, DatasetError, ValueError, FileNotFoundError, PermissionError,
-            TrainingDiverged) as err:
+    except BrokenPipeError:  # the reader left (mqncqr ... | head): not an error
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no flush error
+        return 0
+    except (CliError, DatasetError, ValueError, TrainingDiverged) as err:
+        return _fail(str(err))
+    except OSError as err:  # a missing file, a directory where a file goes, a full disk...
         return _fail(str(err))
     except TrainingInterrupted as err:
         print(f"mqncqr: {err}", file=sys.stderr)
@@ -516,9 +532,6 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("mqncqr: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:  # the reader left (mqncqr ... | head): not an error
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no flush error
-        return 0
 
 
 if __name__ == "__main__":

@@ -121,6 +121,12 @@ def _file_task(spec: str, env_id: str | None, stochastic: str | None) -> Task:
                          f"{sorted(RISKY_TASKS)}" + ("" if origin == "--env" else
                                                      "; give --env to override it"))
     risky_task = relabel.get("task") or RISKY_TASKS[env_id]
+    from mqncqr.envs.stochastic import ENV_IDS
+
+    if ENV_IDS.get(risky_task) != env_id:  # found now, not after training, in the evaluation
+        raise ValueError(f"{spec}: its metadata's stochastic.task {risky_task!r} is not a "
+                         f"risky task of {env_id} (those of {env_id}: "
+                         f"{sorted(t for t, e in ENV_IDS.items() if e == env_id)})")
     if variant != "none" and risky_task == "halfcheetah" and "expert" in Path(spec).name \
             and "medium" not in Path(spec).name:
         risky_task = "halfcheetah-expert"  # its own velocity threshold (SPEC 4.2)

@@ -97,6 +97,8 @@ class RunArgs:
         for seed in (self.seed, *self.seeds):
             if not 0 <= seed < 2**32:
                 raise ValueError(f"seeds must lie in [0, 2**32), got {seed}")
+        if not 0 <= self.dataset_seed < 2**32:
+            raise ValueError(f"--dataset-seed must lie in [0, 2**32), got {self.dataset_seed}")
         if self.dataset_size is not None and self.dataset_size < 1:
             raise ValueError(f"--dataset-size must be positive, got {self.dataset_size}")
         if self.batch_devices != "auto" and (
@@ -251,10 +253,13 @@ class _CsvLog:
         self.columns = list(columns)
         kept = []
         if keep_until is not None and path.exists():
-            with open(path, newline="") as f:
-                reader = csv.DictReader(f)
-                self.columns = list(reader.fieldnames or self.columns)
-                kept = [r for r in reader if r.get("step") and int(r["step"]) <= keep_until]
+            try:
+                with open(path, newline="", encoding="utf-8") as f:
+                    reader = csv.DictReader(f)
+                    self.columns = list(reader.fieldnames or self.columns)
+                    kept = [r for r in reader if r.get("step") and int(r["step"]) <= keep_until]
+            except (ValueError, csv.Error) as err:  # a damaged row, bytes that are not UTF-8
+                raise ValueError(f"{path} cannot be read to resume the run: {err}") from None
         self.file = open(path, "w", newline="")  # noqa: SIM115
         self.writer = csv.DictWriter(self.file, self.columns, extrasaction="ignore")
         self.writer.writeheader()
@@ -383,12 +388,14 @@ class _RunHost:
         return state
 
     def open(self):
-        write_json_atomic(self.out / "config.json", self.record)
         keep = self.loop["step"] if self.resume else None
         self.eval_log = _CsvLog(self.out / "eval.csv", ("step",) + EVAL_KEYS, keep)
         if self.resume and (self.out / "progress.csv").exists():
             self.progress_log = _CsvLog(self.out / "progress.csv", PROGRESS_COLUMNS, keep)
         self.writer = _tensorboard(self.out, keep)
+        # after the logs were read back: a resume refused for a damaged log leaves the
+        # run's config.json as it was
+        write_json_atomic(self.out / "config.json", self.record)
 
     def checkpoint(self, state, name: str = "last.msgpack") -> None:
         save_checkpoint(self.out / "checkpoints" / name, state, self.loop)
@@ -497,6 +504,7 @@ def train_seeds(algo: Algorithm, config, runs: list[RunArgs], dataset: Transitio
     if not resume:  # every seed's directory is checked before any is created
         for out in outs:
             check_run_dir(out)
+    env = task.make_env()  # before any directory is made: an env that cannot be built
     hosts = [_RunHost(algo, config, r, dataset, o, resume, fingerprint,
                       tuple(seeds) if multi else (), devices)
              for r, o in zip(runs, outs, strict=True)]
@@ -511,7 +519,6 @@ def train_seeds(algo: Algorithm, config, runs: list[RunArgs], dataset: Transitio
     state = replicated(_stack(states) if multi else states[0], mesh)
     data = replicated(dataset.as_batch(), mesh)
     policy_fn = jax.jit(lambda state, obs: algo.act(config, state, obs))
-    env = task.make_env()
 
     def member(i):
         return _member(state, i) if multi else state

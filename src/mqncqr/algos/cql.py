@@ -82,7 +82,8 @@ class CQLConfig:
         check_fields(self, counts=("hidden", "q_layers", "actor_hidden", "batch_size",
                                    "num_penalty_actions"),
                      positive=("critic_lr", "actor_lr", "lagrange_lr", "alpha_lr", "alpha"),
-                     unit=("gamma",), rates=("target_update_rate",))
+                     unit=("gamma",), rates=("target_update_rate",),
+                     nonnegative=("min_z_weight",))
 
     @property
     def q_net(self) -> ScalarQ:

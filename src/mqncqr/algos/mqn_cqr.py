@@ -169,7 +169,8 @@ class MQNCQRConfig:
                                    "penalty_batch_blocks", "critic_batch_blocks"),
                      positive=("critic_lr", "actor_lr", "lagrange_lr", "alpha_lr", "gap_scale",
                                "kappa", "alpha"),
-                     unit=("gamma",), rates=("target_update_rate",))
+                     unit=("gamma",), rates=("target_update_rate",),
+                     nonnegative=("min_z_weight",))
         RiskMeasure.parse(self.risk)
         actions = 3 * self.num_penalty_actions
         if self.penalty_chunks > 1 and (self.penalty != "cql" or actions % self.penalty_chunks):

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +24,7 @@ from mqncqr.data.dataset import (
     check_action_box,
     check_finite,
 )
+from mqncqr.io import temporary_beside
 
 REQUIRED = ("observations", "actions", "rewards", "terminals")
 RANKS = dict(observations=2, actions=2, rewards=1, terminals=1, timeouts=1,
@@ -191,7 +191,7 @@ def save_hdf5(path: str | Path, arrays: dict, metadata: dict) -> Path:
         raise DatasetError(f"{path} exists; choose another output path (nothing overwritten)")
     check_arrays({k: np.asarray(v) for k, v in arrays.items()}, str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = temporary_beside(path)
     os.close(fd)
     h5py = _h5py()
     try:
