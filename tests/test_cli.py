@@ -144,6 +144,9 @@ def test_a_diverging_run_stops_with_one_line_that_says_what_is_kept(tmp_path, ca
     (["bench", "--cases"], "at least one case"),
     (["bench", "--cases", "sac", "--json", "/nonexistent/dir/b.json"], "not a writable"),
     (["train", "--dataset"], "argument --dataset: expected one argument"),  # first pass too
+    (["train", "--dataset", "two-paths-03"], "dataset 'two-paths-03': write it 'two-paths-3'"),
+    (["train", "--dataset", "two-paths-0"], "write it 'two-paths'"),
+    (["train", "--resume", "--out", "x", "--st", "5"], "not ['--st', '5']"),  # no abbreviations
     (["train", "--critic-lr", "inf"], "critic_lr=inf must be a finite number"),
     (["train", "--kappa", "nan"], "kappa=nan must be a finite number"),
     (["train", "--penalty", "cql", "--min-z-weight", "-5"], "min_z_weight=-5.0 must be >= 0"),
@@ -201,6 +204,13 @@ def test_a_corrupt_json_file_is_named_in_the_error(tmp_path, capsys):
     code, _, err = run_cli(["plot", str(run)], capsys)
     assert_one_line_error(code, err, "nothing to plot")
     assert not (run / "plots").exists()
+
+
+def test_resume_answers_help(capsys):
+    """Resume's own errors point at `mqncqr train --resume --help`: it must exist."""
+    code, out, _ = run_cli(["train", "--resume", "--help"], capsys)
+    assert code == 0 and out.startswith("usage: mqncqr train --resume")
+    assert "--steps" in out and "--no-progress" in out
 
 
 @pytest.mark.parametrize("command", ["presets", "datasets"])

@@ -202,37 +202,28 @@ def test_resume_evaluate_plot_errors(argv, needle, capsys):
     assert_one_line_error(code, err, needle)
 
 
-def test_resume_of_a_finished_run_with_fewer_steps_is_refused(tmp_path, capsys):
-    algo, config, run, dataset, task = setup(steps=50)
-    train(algo, config, run, dataset, task, tmp_path / "r")
-    before = (tmp_path / "r" / "summary.json").read_bytes()
-    code, _, err = run_cli(["train", "--resume", "--out", str(tmp_path / "r"), "--steps", "25"],
-                           capsys)
-    assert_one_line_error(code, err, "already at step 50")
-    assert (tmp_path / "r" / "summary.json").read_bytes() == before
-
-
-def test_damaged_logs_and_a_blocked_output_are_one_line_errors_that_change_nothing(
-        tmp_path, capsys):
+def test_resume_of_a_finished_run_with_fewer_steps_or_damaged_logs_is_refused(tmp_path,
+                                                                              capsys):
+    """... and a blocked output of `evaluate`: one-line errors that change nothing."""
     algo, config, run, dataset, task = setup(steps=50)
     out = tmp_path / "r"
     train(algo, config, run, dataset, task, out)
-    (out / "evaluation.json").mkdir()  # where evaluate writes its file: any OSError
-    code, _, err = run_cli(["evaluate", str(out), "--episodes", "2"], capsys)
-    assert_one_line_error(code, err, "evaluation.json")
+    before = (out / "summary.json").read_bytes()
+    code, _, err = run_cli(["train", "--resume", "--out", str(out), "--steps", "25"], capsys)
+    assert_one_line_error(code, err, "already at step 50")
+    assert (out / "summary.json").read_bytes() == before
     config_before = (out / "config.json").read_bytes()
-    progress = (out / "progress.csv").read_text()
-    for name, damaged in (("progress.csv", progress + "abc,1,2\n"),
+    for name, damaged in (("progress.csv", (out / "progress.csv").read_bytes() + b"abc,1,2\n"),
                           ("eval.csv", b"step,mean_return\n\xff\xfe,1\n")):
         kept = (out / name).read_bytes()
-        if isinstance(damaged, str):
-            (out / name).write_text(damaged)
-        else:
-            (out / name).write_bytes(damaged)
+        (out / name).write_bytes(damaged)
         code, _, err = run_cli(["train", "--resume", "--out", str(out), "--steps", "75"], capsys)
         assert_one_line_error(code, err, f"{out / name} cannot be read to resume the run")
         assert (out / "config.json").read_bytes() == config_before  # not rewritten first
         (out / name).write_bytes(kept)
+    (out / "evaluation.json").mkdir()  # where evaluate writes its file: any OSError
+    code, _, err = run_cli(["evaluate", str(out), "--episodes", "2"], capsys)
+    assert_one_line_error(code, err, "evaluation.json")
 
 
 @pytest.fixture(scope="module")

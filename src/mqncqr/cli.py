@@ -200,11 +200,14 @@ def _resume(argv: list[str]) -> int:
     from mqncqr.tasks import get_task
     from mqncqr.train import read_run_config, request_cpu_devices, train_seeds
 
-    parser = _Parser(prog="mqncqr train --resume", add_help=False)
-    parser.add_argument("--resume", action="store_true")
-    parser.add_argument("--out")
-    parser.add_argument("--steps", type=int)
-    parser.add_argument("--no-progress", action="store_true")
+    parser = _Parser(prog="mqncqr train --resume", allow_abbrev=False,  # as `train` itself
+                     description="Continue the run in --out (or every seed of a --seeds run) "
+                     "from its last checkpoint, with the configuration it saved.")
+    parser.add_argument("--resume", action="store_true", help="continue a run")
+    parser.add_argument("--out", help="the run directory (or the --seeds run's parent)")
+    parser.add_argument("--steps", type=int, help="train up to this many updates in all "
+                        "(default: the run's own)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     known, unknown = parser.parse_known_args(argv)
     if unknown:
         raise CliError(f"--resume continues the run in --out with its saved configuration; "

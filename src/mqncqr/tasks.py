@@ -172,5 +172,11 @@ def get_task(name: str, env: str | None = None, stochastic: str | None = None) -
         return _two_paths(0)
     match = re.fullmatch(r"two-paths-(\d+)", name)
     if match:
-        return _two_paths(int(match.group(1)))
-    raise ValueError(f"unknown dataset {name!r}; built-in datasets: {', '.join(BUILTIN)}")
+        length = int(match.group(1))
+        canonical = "two-paths" if length == 0 else f"two-paths-{length}"
+        if name != canonical:  # a run records the name it was given: one name per task
+            raise ValueError(f"dataset {name!r}: write it {canonical!r}")
+        return _two_paths(length)
+    raise ValueError(f"unknown dataset {name!r}; built-in datasets: {', '.join(BUILTIN)} "
+                     "(two-paths-L: L more steps before the payoff, L = 1, 2, ...), or a "
+                     "dataset file")
