@@ -152,6 +152,15 @@ def test_train_on_a_relabelled_file_evaluates_on_the_risky_env(relabelled, capsy
     capsys.readouterr()
     assert main(["evaluate", str(run), "--episodes", "2"]) == 0
     assert json.loads(capsys.readouterr().out)["episodes"] == 2
+    # the run's config.json records what the evaluation needs: the file may be gone
+    away = out.with_name("elsewhere.hdf5")
+    out.rename(away)
+    try:
+        assert main(["evaluate", str(run), "--episodes", "2"]) == 0
+        evaluated = json.loads(capsys.readouterr().out)
+        assert evaluated["episodes"] == 2 and 0.0 <= evaluated["violation_ratio"] <= 1.0
+    finally:
+        away.rename(out)
 
 
 @pytest.mark.parametrize("extra,needle", [

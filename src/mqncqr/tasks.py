@@ -96,16 +96,23 @@ RISKY_TASKS = {"Hopper-v5": "hopper", "HalfCheetah-v5": "halfcheetah", "Walker2d
 STOCHASTIC = ("official", "paper", "none")
 
 
-def _file_task(spec: str, env_id: str | None, stochastic: str | None) -> Task:
+def _file_task(spec: str, env_id: str | None, stochastic: str | None,
+               recorded: dict | None = None) -> Task:
     """A dataset file (`PATH` or `minari:ID`) and the environment its policies are evaluated on.
 
     The env and its risky wrapper come from the flags, else from the file's metadata
     (project files and relabelled files record both), else from a D4RL-style file name.
+    `recorded`: the dataset's record in a run's config.json (its metadata, widths and size),
+    read instead of the file: evaluating a run needs only its env, not the data.
     """
     from mqncqr.data.formats import load_dataset_file
 
-    dataset = load_dataset_file(spec)
-    meta = dataset.metadata
+    if recorded is None:
+        dataset = load_dataset_file(spec)
+        meta, widths, size = dataset.metadata, (dataset.obs_dim, dataset.act_dim), len(dataset)
+    else:
+        dataset, meta = None, recorded.get("metadata") or {}
+        widths, size = (recorded["obs_dim"], recorded["act_dim"]), recorded["size"]
     origin = "--env" if env_id else f"{spec}: its metadata's env_id"  # who named the env
     env_id = env_id or meta.get("env_id")
     if env_id is None:
@@ -133,12 +140,15 @@ def _file_task(spec: str, env_id: str | None, stochastic: str | None) -> Task:
     from mqncqr.data.relabel import ACT_DIMS, OBS_DIMS
 
     dims = OBS_DIMS[RISKY_TASKS[env_id]], ACT_DIMS[RISKY_TASKS[env_id]]
-    if (dataset.obs_dim, dataset.act_dim) != dims:
-        raise ValueError(f"{spec}: observations of width {dataset.obs_dim} and actions of "
-                         f"width {dataset.act_dim} do not match {env_id} {dims}")
+    if widths != dims:
+        raise ValueError(f"{spec}: observations of width {widths[0]} and actions of "
+                         f"width {widths[1]} do not match {env_id} {dims}")
 
     def make_dataset(size, seed):
         del size, seed  # a file is what it is
+        if dataset is None:
+            raise ValueError(f"{spec}: this task was made from a run's record of the file, "
+                             "for evaluation only; it has no data")
         return dataset
 
     def make_env():
@@ -149,20 +159,21 @@ def _file_task(spec: str, env_id: str | None, stochastic: str | None) -> Task:
             return VectorRiskyEnv(risky_task, params=params)
         return VectorRiskyEnv(risky_task, variant)
 
-    return Task(spec, make_dataset, make_env, 1000, len(dataset),
-                reference=D4RL_REFERENCE.get(env_id))
+    return Task(spec, make_dataset, make_env, 1000, size, reference=D4RL_REFERENCE.get(env_id))
 
 
 def is_builtin(name: str) -> bool:
     return name in ("pointmass", "two-paths") or re.fullmatch(r"two-paths-(\d+)", name) is not None
 
 
-def get_task(name: str, env: str | None = None, stochastic: str | None = None) -> Task:
+def get_task(name: str, env: str | None = None, stochastic: str | None = None,
+             recorded: dict | None = None) -> Task:
     """Built-in task by name (`pointmass`, `two-paths`, `two-paths-L`), or a dataset file
-    (`PATH`, `minari:ID`) evaluated on `env` with the risky wrapper `stochastic`."""
+    (`PATH`, `minari:ID`) evaluated on `env` with the risky wrapper `stochastic` (from a
+    run's `recorded` dataset, without the file, where given)."""
     if not is_builtin(name) and (name.startswith("minari:") or Path(name).suffix in (
-            ".hdf5", ".h5") or Path(name).exists()):
-        return _file_task(name, env, stochastic)
+            ".hdf5", ".h5") or Path(name).exists() or recorded is not None):
+        return _file_task(name, env, stochastic, recorded)
     if env is not None or stochastic is not None:
         raise ValueError(f"--env and --stochastic apply to dataset files, not to the built-in "
                          f"dataset {name!r}")

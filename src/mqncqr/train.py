@@ -656,12 +656,17 @@ def load_run(run_dir: str | Path, checkpoint: str = "last"):
 def evaluate_run(run_dir: str | Path, episodes: int = 100, seed: int | None = None,
                  checkpoint: str = "last") -> dict:
     """Evaluate a run's policy and write RUN_DIR/evaluation.json (SPEC 5 keys)."""
-    from mqncqr.tasks import get_task
+    from mqncqr.tasks import get_task, is_builtin
 
     if episodes < 1:
         raise ValueError(f"--episodes must be positive, got {episodes}")
     algo, config, run, state, loop = load_run(run_dir, checkpoint)
-    task = get_task(run.dataset, run.env, run.stochastic)
+    recorded = None  # a file's record in config.json: the file itself need not be there
+    if not is_builtin(run.dataset):
+        recorded = read_json(Path(run_dir) / "config.json").get("dataset") or {}
+        if not {"obs_dim", "act_dim", "size"} <= set(recorded):
+            recorded = None  # a record without them: read the file
+    task = get_task(run.dataset, run.env, run.stochastic, recorded)
     policy_fn = jax.jit(lambda obs: algo.act(config, state, obs))
     result = evaluate(task.make_env(),
                       lambda obs: np.asarray(policy_fn(jnp.asarray(obs, jnp.float32))),
