@@ -131,6 +131,12 @@ def cmd_train(argv: list[str]) -> int:
     run, config = parsed.run, parsed.config
     run.validate()
     config.validate()
+    from mqncqr.tasks import is_builtin
+
+    ignored = [flag for flag in ("--dataset-size", "--dataset-seed") if flag in argv]
+    if ignored and not is_builtin(task.name):  # a file is what it is: say so, not ignore
+        raise CliError(f"{' and '.join(ignored)} apply to the built-in datasets, which are "
+                       f"generated; {task.name} is a dataset file")
     dataset = task.make_dataset(run.dataset_size or task.default_size, run.dataset_seed)
     request_cpu_devices(_cpu_devices(run.batch_devices, algo, config, dataset))  # JAX unstarted
     risk = getattr(config, "risk", "neutral").replace(":", "")
