@@ -112,11 +112,13 @@ def test_malformed_metadata_is_refused_by_train_and_relabel(tmp_path, capsys):
     assert _digest(path) == before and not (tmp_path / "r.hdf5").exists()
 
 
-@pytest.mark.parametrize("flag", ["--dataset-size", "--dataset-seed"])
-def test_generator_flags_on_a_file_are_refused_not_ignored(relabelled, flag, tmp_path, capsys):
+@pytest.mark.parametrize("flag, given", [("--dataset-size", ["--dataset-size", "5"]),
+                                         ("--dataset-seed", ["--dataset-seed=5"])])
+def test_generator_flags_on_a_file_are_refused_not_ignored(relabelled, flag, given, tmp_path,
+                                                           capsys):
     _, _, out = relabelled
     run = tmp_path / "run"
-    assert main(["train", "--algo", "bc", "--dataset", str(out), flag, "5", "--steps", "2",
+    assert main(["train", "--algo", "bc", "--dataset", str(out), *given, "--steps", "2",
                  "--out", str(run)]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and f"{flag} apply to the built-in" in err, err

@@ -18,7 +18,7 @@ from typing import Annotated
 import tyro
 
 from mqncqr.data.dataset import DatasetError
-from mqncqr.train import TrainingDiverged, TrainingInterrupted
+from mqncqr.train import SEED_LIMIT, TrainingDiverged, TrainingInterrupted
 
 USAGE = """usage: mqncqr COMMAND [options]
 
@@ -82,7 +82,7 @@ def _seed(text: str) -> int:
         value = int(text)
     except ValueError:
         value = -1
-    if not 0 <= value < 2**32:
+    if not 0 <= value < SEED_LIMIT:
         raise argparse.ArgumentTypeError(f"must be an integer in [0, 2**32), got {text!r}")
     return value
 
@@ -95,7 +95,7 @@ def _fail(message: str) -> int:
 def cmd_train(argv: list[str]) -> int:
     from mqncqr.algos import get_algorithm
     from mqncqr.algos.presets import PRESETS, apply_presets
-    from mqncqr.tasks import get_task
+    from mqncqr.tasks import get_task, is_builtin
     from mqncqr.train import RunArgs, check_run_dir, request_cpu_devices, train, train_seeds
 
     if "--resume" in argv:
@@ -131,9 +131,8 @@ def cmd_train(argv: list[str]) -> int:
     run, config = parsed.run, parsed.config
     run.validate()
     config.validate()
-    from mqncqr.tasks import is_builtin
-
-    ignored = [flag for flag in ("--dataset-size", "--dataset-seed") if flag in argv]
+    ignored = [flag for flag, given in (("--dataset-size", run.dataset_size is not None),
+                                        ("--dataset-seed", run.dataset_seed != RunArgs.dataset_seed)) if given]
     if ignored and not is_builtin(task.name):  # a file is what it is: say so, not ignore
         raise CliError(f"{' and '.join(ignored)} apply to the built-in datasets, which are "
                        f"generated; {task.name} is a dataset file")

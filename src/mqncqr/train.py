@@ -34,6 +34,9 @@ PROGRESS_COLUMNS = ("step", "critic_loss", "actor_loss", "crossing_ratio", "z_lo
                     "z_high", "q_data", "q_random")
 
 
+SEED_LIMIT = 2**32  # seeds lie in [0, SEED_LIMIT): NumPy's and JAX's 32-bit seeds
+
+
 @dataclasses.dataclass
 class RunArgs:
     """What to train on and how long; the algorithm's own hyperparameters live in its config."""
@@ -95,9 +98,9 @@ class RunArgs:
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"--seeds repeats a seed: {list(self.seeds)}")
         for seed in (self.seed, *self.seeds):
-            if not 0 <= seed < 2**32:
+            if not 0 <= seed < SEED_LIMIT:
                 raise ValueError(f"seeds must lie in [0, 2**32), got {seed}")
-        if not 0 <= self.dataset_seed < 2**32:
+        if not 0 <= self.dataset_seed < SEED_LIMIT:
             raise ValueError(f"--dataset-seed must lie in [0, 2**32), got {self.dataset_seed}")
         if self.dataset_size is not None and self.dataset_size < 1:
             raise ValueError(f"--dataset-size must be positive, got {self.dataset_size}")
