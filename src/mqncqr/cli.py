@@ -131,8 +131,9 @@ def cmd_train(argv: list[str]) -> int:
     run, config = parsed.run, parsed.config
     run.validate()
     config.validate()
-    ignored = [flag for flag, given in (("--dataset-size", run.dataset_size is not None),
-                                        ("--dataset-seed", run.dataset_seed != RunArgs.dataset_seed)) if given]
+    generated = (("--dataset-size", run.dataset_size is not None),
+                 ("--dataset-seed", run.dataset_seed != RunArgs.dataset_seed))
+    ignored = [flag for flag, given in generated if given]
     if ignored and not is_builtin(task.name):  # a file is what it is: say so, not ignore
         raise CliError(f"{' and '.join(ignored)} apply to the built-in datasets, which are "
                        f"generated; {task.name} is a dataset file")
