@@ -8,7 +8,7 @@ import math
 import pytest
 
 from mqncqr.algos import ALGORITHMS
-from mqncqr.validation import check_fields
+from mqncqr.validation import FieldError, check_fields, cli_flags
 
 
 @pytest.mark.parametrize("name", sorted(ALGORITHMS))
@@ -49,3 +49,26 @@ def test_the_ranges_and_their_messages():
             check_fields(Config(**change), **fields)
     for weight in (0.0, 3.0):  # the bounds themselves pass
         check_fields(Config(weight=weight), **fields)
+
+
+def test_a_refused_field_is_named_by_its_flag_where_the_command_line_has_one():
+    @dataclasses.dataclass
+    class Config:
+        train_steps: int = 10
+        start_steps: int = -2
+        batch_size: int = 0
+
+    err = FieldError("start_steps", -2, "must lie in [0, train_steps)")
+    assert str(err) == "start_steps=-2 must lie in [0, train_steps)"  # the library's message
+    assert isinstance(err, ValueError)
+    assert err.for_flags(cli_flags(Config())) == "--start-steps -2 must lie in [0, --train-steps)"
+    renamed = {"train_steps": "--sac-steps", "start_steps": "--start-steps"}
+    assert err.for_flags(renamed) == "--start-steps -2 must lie in [0, --sac-steps)"
+    assert err.for_flags({}) == str(err)
+    with pytest.raises(FieldError) as caught:  # a field the command has no flag for
+        check_fields(Config(start_steps=0), counts=("batch_size",))
+    assert caught.value.for_flags(renamed) == "batch_size=0 must be at least 1"
+    text = FieldError("anchor", "top", "is not one of ('bottom', 'median')")
+    assert text.for_flags(cli_flags(Config())) == str(text)  # no flag: unchanged
+    assert (text.for_flags({"anchor": "--anchor"})
+            == "--anchor 'top' is not one of ('bottom', 'median')")

@@ -19,6 +19,7 @@ import tyro
 
 from mqncqr.data.dataset import DatasetError
 from mqncqr.train import SEED_LIMIT, TrainingDiverged, TrainingInterrupted
+from mqncqr.validation import FieldError, cli_flags
 
 USAGE = """usage: mqncqr COMMAND [options]
 
@@ -87,6 +88,15 @@ def _seed(text: str) -> int:
     return value
 
 
+def _validate_with_flags(config, flags: dict[str, str] | None = None) -> None:
+    """config.validate(), its refusal naming the flag that set the field (`flags`: field ->
+    flag; default: every field is its own flag, as `train`'s tyro parser makes them)."""
+    try:
+        config.validate()
+    except FieldError as err:
+        raise CliError(err.for_flags(cli_flags(config) if flags is None else flags)) from None
+
+
 def _fail(message: str) -> int:
     print(f"mqncqr: error: {message}", file=sys.stderr)
     return 2
@@ -130,7 +140,7 @@ def cmd_train(argv: list[str]) -> int:
                        f"Train {algo.name}: {algo.description}.")
     run, config = parsed.run, parsed.config
     run.validate()
-    config.validate()
+    _validate_with_flags(config)
     generated = (("--dataset-size", run.dataset_size is not None),
                  ("--dataset-seed", run.dataset_seed != RunArgs.dataset_seed))
     ignored = [flag for flag, given in generated if given]
@@ -408,6 +418,12 @@ def cmd_compare(argv: list[str]) -> int:
     return 0
 
 
+# the SACConfig fields `collect` sets from flags of other names, or none (batch_size...)
+COLLECT_FLAGS = {"train_steps": "--sac-steps", "start_steps": "--start-steps",
+                 "eval_every": "--eval-every", "checkpoint_every": "--checkpoint-every",
+                 "hidden": "--hidden", "seed": "--seed"}
+
+
 def cmd_collect(argv: list[str]) -> int:
     from mqncqr.collect.pipeline import LEVELS, collect
     from mqncqr.collect.sac import SACConfig
@@ -436,7 +452,7 @@ def cmd_collect(argv: list[str]) -> int:
                        start_steps=min(args.start_steps, args.sac_steps - 1),
                        eval_every=args.eval_every, checkpoint_every=args.checkpoint_every,
                        hidden=args.hidden)
-    config.validate()
+    _validate_with_flags(config, COLLECT_FLAGS)
     try:
         meta = collect(args.env, args.level, args.size, args.out, config, args.work,
                        progress=not args.no_progress)

@@ -4,6 +4,37 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
+from collections.abc import Mapping
+
+
+class FieldError(ValueError):
+    """A config field's value refused: `"<field>=<value> <why>"`, so that the command line,
+    which knows the flag that set the field, can name the flag instead (:meth:`for_flags`)."""
+
+    def __init__(self, field: str, value, why: str):
+        super().__init__(f"{field}={value!r} {why}" if isinstance(value, str)
+                         else f"{field}={value} {why}")
+        self.field, self.value, self.why = field, value, why
+
+    def for_flags(self, flags: Mapping[str, str]) -> str:
+        """The message with the fields named by their flags (`flags`: field -> flag): the bad
+        field, and the snake_case fields its reason names; fields without a flag keep their
+        names."""
+        def name(match: re.Match) -> str:
+            return flags.get(match.group(0), match.group(0))
+
+        value = repr(self.value) if isinstance(self.value, str) else self.value
+        why = re.sub(r"\b[a-z][a-z0-9]*(?:_[a-z0-9]+)+\b", name, self.why) if flags else self.why
+        field = flags.get(self.field)
+        return f"{field} {value} {why}" if field else f"{self.field}={value} {why}"
+
+
+def cli_flags(config, renamed: Mapping[str, str] | None = None) -> dict[str, str]:
+    """field -> flag for a config whose fields are flags of their own names (tyro's
+    `--field-name`), with `renamed` for a command that names some differently."""
+    flags = {f.name: "--" + f.name.replace("_", "-") for f in dataclasses.fields(config)}
+    return {**flags, **(renamed or {})}
 
 
 def check_fields(config, counts=(), positive=(), unit=(), rates=(), nonnegative=()) -> None:
@@ -12,19 +43,12 @@ def check_fields(config, counts=(), positive=(), unit=(), rates=(), nonnegative=
     for field in dataclasses.fields(config):
         value = getattr(config, field.name)
         if isinstance(value, float) and not math.isfinite(value):
-            raise ValueError(f"{field.name}={value} must be a finite number")
-    for name in counts:
-        if getattr(config, name) < 1:
-            raise ValueError(f"{name}={getattr(config, name)} must be at least 1")
-    for name in positive:
-        if not getattr(config, name) > 0:
-            raise ValueError(f"{name}={getattr(config, name)} must be positive")
-    for name in unit:
-        if not 0 <= getattr(config, name) <= 1:
-            raise ValueError(f"{name}={getattr(config, name)} must lie in [0, 1]")
-    for name in rates:
-        if not 0 < getattr(config, name) <= 1:
-            raise ValueError(f"{name}={getattr(config, name)} must lie in (0, 1]")
-    for name in nonnegative:
-        if not getattr(config, name) >= 0:
-            raise ValueError(f"{name}={getattr(config, name)} must be >= 0")
+            raise FieldError(field.name, value, "must be a finite number")
+    for names, refused, why in ((counts, lambda v: v < 1, "must be at least 1"),
+                                (positive, lambda v: not v > 0, "must be positive"),
+                                (unit, lambda v: not 0 <= v <= 1, "must lie in [0, 1]"),
+                                (rates, lambda v: not 0 < v <= 1, "must lie in (0, 1]"),
+                                (nonnegative, lambda v: not v >= 0, "must be >= 0")):
+        for name in names:
+            if refused(getattr(config, name)):
+                raise FieldError(name, getattr(config, name), why)

@@ -44,7 +44,7 @@ from mqncqr.networks import (
     tanh_gaussian_sample,
 )
 from mqncqr.risk import RiskMeasure, risk_fractions, risk_values
-from mqncqr.validation import check_fields
+from mqncqr.validation import FieldError, check_fields
 
 PENALTIES = ("cql", "paper", "none")
 
@@ -162,7 +162,7 @@ class MQNCQRConfig:
                        matmul_dtype=MATMUL_DTYPES)
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
-                raise ValueError(f"{name}={getattr(self, name)!r}: choose one of {allowed}")
+                raise FieldError(name, getattr(self, name), f"is not one of {allowed}")
         check_fields(self, counts=("hidden", "embed_dim", "actor_hidden", "n_quantiles",
                                    "n_target_quantiles", "n_risk_quantiles", "batch_size",
                                    "num_penalty_actions", "grid_size", "penalty_chunks",
@@ -174,8 +174,9 @@ class MQNCQRConfig:
         RiskMeasure.parse(self.risk)
         actions = 3 * self.num_penalty_actions
         if self.penalty_chunks > 1 and (self.penalty != "cql" or actions % self.penalty_chunks):
-            raise ValueError(f"penalty_chunks={self.penalty_chunks} must divide the cql "
-                             f"penalty's 3 x num_penalty_actions = {actions} sampled actions"
+            raise FieldError("penalty_chunks", self.penalty_chunks,
+                             f"must divide the cql penalty's 3 x num_penalty_actions = "
+                             f"{actions} sampled actions"
                              + ("" if self.penalty == "cql" else
                                 f" (penalty={self.penalty!r} has none to chunk)"))
 

@@ -22,7 +22,7 @@ from mqncqr.fractions import Fractions, sample_fractions
 from mqncqr.losses import quantile_huber_loss, vae_loss
 from mqncqr.networks import VAE, Critic, PerturbationActor, vae_sample
 from mqncqr.risk import RiskMeasure, estimate_risk
-from mqncqr.validation import check_fields
+from mqncqr.validation import FieldError, check_fields
 
 # ORAAC's fractions, for its critic's loss and its actor's CVaR: K ~ U(0, 1) averaged with
 # equal weights (Monte Carlo), as its code does
@@ -81,9 +81,9 @@ class ORAACConfig:
                      positive=("critic_lr", "actor_lr", "vae_lr", "kappa", "latent_clip"),
                      unit=("gamma",), rates=("target_update_rate",))
         if not 0 <= self.perturbation <= 2:
-            raise ValueError(f"perturbation={self.perturbation} must lie in [0, 2]")
+            raise FieldError("perturbation", self.perturbation, "must lie in [0, 2]")
         if self.kl_weight < 0:
-            raise ValueError(f"kl_weight={self.kl_weight} must be >= 0")
+            raise FieldError("kl_weight", self.kl_weight, "must be >= 0")
         if not self.vae_hidden or not self.perturb_hidden:
             raise ValueError("vae_hidden and perturb_hidden need at least one layer")
         RiskMeasure.parse(self.risk)

@@ -27,7 +27,7 @@ from mqncqr.data.dataset import Batch
 from mqncqr.io import write_bytes_atomic, write_json_atomic
 from mqncqr.networks import TanhGaussianActor, tanh_gaussian_sample
 from mqncqr.train import _StopOnSigint
-from mqncqr.validation import check_fields
+from mqncqr.validation import FieldError, check_fields
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,7 +63,7 @@ class SACConfig:
                                    "eval_every", "eval_episodes", "checkpoint_every"),
                      positive=("lr",))
         if not 0 <= self.start_steps < self.train_steps:
-            raise ValueError(f"start_steps={self.start_steps} must lie in [0, train_steps)")
+            raise FieldError("start_steps", self.start_steps, "must lie in [0, train_steps)")
 
     @property
     def update_config(self) -> cql.CQLConfig:
