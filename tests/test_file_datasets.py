@@ -248,3 +248,49 @@ def test_a_bad_env_id_in_the_metadata_is_blamed_on_the_file_not_on_env(tmp_path)
     with pytest.raises(ValueError, match=r"^--env 'Nope-v1'"):
         get_task(str(path), "Nope-v1")
     assert get_task(str(path), "Hopper-v5").name == str(path)  # --env overrides the file
+
+
+def test_a_missing_minari_folder_is_reported_and_never_made(monkeypatch, capsys, tmp_path):
+    """Minari's listing makes $MINARI_DATASETS_PATH; `datasets` and `--dataset minari:ID`
+    only read: a missing folder lists nothing, loads nothing, and is still missing after."""
+    import sys
+    import types
+
+    calls = []
+    fake = types.ModuleType("minari")
+    fake.list_local_datasets = lambda: calls.append("list") or {}
+    monkeypatch.setitem(sys.modules, "minari", fake)
+    absent = tmp_path / "no-minari-here"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(absent))
+    monkeypatch.setenv("MQNCQR_DATA_DIR", str(tmp_path / "none"))
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "none"))
+    assert main(["datasets"]) == 0
+    assert f"Minari datasets in {absent} ($MINARI_DATASETS_PATH):\n  (none)" in (
+        capsys.readouterr().out)
+    from mqncqr.data.formats import load_dataset_file
+
+    with pytest.raises(DatasetError, match=f"no local Minari datasets \\({absent} does not"):
+        load_dataset_file("minari:some/dataset-v0")
+    assert not calls and not absent.exists()
+    absent.mkdir()  # there: Minari lists it
+    assert main(["datasets"]) == 0
+    assert calls == ["list"]
+
+
+def test_a_folder_named_like_a_file_is_not_listed(monkeypatch, capsys, tmp_path):
+    root = tmp_path / "files"
+    (root / "looks_like.hdf5").mkdir(parents=True)
+    _random_hopper_file(root / "hopper_fine.hdf5", steps=20)
+    (root / "broken.hdf5").write_bytes(b"not hdf5")
+    monkeypatch.setenv("MQNCQR_DATA_DIR", str(root))
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "none"))
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "none2"))
+    assert main(["datasets"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert not [line for line in lines if "looks_like" in line]
+    broken = [line for line in lines if "broken.hdf5" in line]
+    assert len(broken) == 1 and "unreadable" in broken[0]
+    assert f"  {root / 'hopper_fine.hdf5'}  20 rows  env: Hopper-v5" in lines
+    # every line of the project section is an entry of its own
+    start = lines.index(f"project files in {root} ($MQNCQR_DATA_DIR):")
+    assert all(line.startswith(f"  {root}") for line in lines[start + 1:])

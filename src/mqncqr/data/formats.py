@@ -224,6 +224,10 @@ def load_minari(dataset_id: str) -> TransitionDataset:
     except ImportError:
         raise DatasetError(f"{source}: the minari package is not installed "
                            "(pip install 'mqncqr[minari]')") from None
+    if not minari_root().is_dir():  # Minari would make the folder: only read what is there
+        raise DatasetError(f"{source}: no local Minari datasets ({minari_root()} does not "
+                           "exist); download it first with `minari download`, mqncqr never "
+                           "downloads at run time")
     try:
         local = minari.list_local_datasets()
     except Exception as err:  # a damaged local directory
@@ -300,8 +304,9 @@ def describe_hdf5(path: Path) -> dict:
             meta = {}
             if METADATA_ATTR in f.attrs:
                 meta = decode_metadata(f.attrs[METADATA_ATTR])
-    except (OSError, KeyError, ValueError, TypeError) as err:
-        return {"path": str(path), "rows": None, "env_id": None, "problem": str(err)}
+    except (OSError, KeyError, ValueError, TypeError) as err:  # one line in a listing
+        return {"path": str(path), "rows": None, "env_id": None,
+                "problem": " ".join(str(err).split())}
     return {"path": str(path), "rows": rows, "env_id": meta.get("env_id") or infer_env_id(path),
             "stochastic": (meta.get("stochastic") or {}).get("variant"),
             "problem": None if rows is not None else "no 'rewards' key"}
@@ -311,9 +316,11 @@ def local_datasets() -> dict[str, list[dict]]:
     """Dataset files found in the D4RL, Minari and project directories."""
     found = {}
     for label, root in (("d4rl", d4rl_root()), ("mqncqr", project_root())):
-        files = sorted(root.rglob("*.hdf5")) if root.is_dir() else []
+        files = sorted(p for p in root.rglob("*.hdf5") if p.is_file()) if root.is_dir() else []
         found[label] = [describe_hdf5(p) for p in files]
     found["minari"] = []
+    if not minari_root().is_dir():  # none; and listing them would make the folder
+        return found
     try:
         import minari
     except ImportError:
