@@ -104,7 +104,7 @@ def test_collect_cli_errors(tmp_path, capsys):
     assert "invalid choice" in capsys.readouterr().err
     assert main(["collect", "--env", "Hopper-v5", "--level", "medium", "--out",
                  str(tmp_path / "y.hdf5"), "--sac-steps", "0"]) == 2
-    assert "train_steps" in capsys.readouterr().err
+    assert "--sac-steps 0 must be at least 1" in capsys.readouterr().err  # the flag named
 
 
 def run_collect_cli(argv, capsys):

@@ -256,5 +256,9 @@ def test_minari_dataset_gives_the_transitions_of_the_equivalent_d4rl_file(tmp_pa
 def test_minari_dataset_that_is_not_local_is_never_downloaded(tmp_path, monkeypatch):
     pytest.importorskip("minari")
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "empty"))
+    with pytest.raises(DatasetError, match="no local Minari datasets"):  # the folder is missing
+        load_dataset_file("minari:D4RL/door/human-v2")
+    assert not (tmp_path / "empty").exists()  # and not made
+    (tmp_path / "empty").mkdir()
     with pytest.raises(DatasetError, match="not found among the local Minari datasets"):
         load_dataset_file("minari:D4RL/door/human-v2")
