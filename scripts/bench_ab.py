@@ -8,12 +8,20 @@ slow and fast moments fall on every value alike, and reports the median call of 
     python scripts/bench_ab.py --case mqn-cqr-paper --field critic_batch_blocks --values 1 8 \\
         --calls 8 --json docs/results/ab_critic_batch_blocks_mqn_cqr_paper.json
     python scripts/bench_ab.py --case mqn-cqr-paper --field batch_devices --values 1 2
+
+A field `module.NAME` is a constant of `mqncqr.module` instead, set while its value's program
+is traced and compiled (`--patch module.NAME=VALUE` sets one for every value's program):
+
+    python scripts/bench_ab.py --case mqn-cqr-paper-8dev --field networks.BLOCK_MIN_ROWS \
+        --values 512 256 --patch networks.BLOCK_MIN_ELEMENTS=1
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import importlib
 import json
 
 import jax
@@ -43,16 +51,40 @@ def program(case: bench.Case):
     return chunk.lower(*args).compile(), args, case.scan_steps * case.seeds
 
 
-def run(case_name: str, field: str, values: list, calls: int) -> dict:
+@contextlib.contextmanager
+def constants(patches: dict):
+    """mqncqr's module constants ({"module.NAME": value}) set inside, restored after."""
+    saved = []
+    try:
+        for dotted, value in patches.items():
+            module_name, _, name = dotted.rpartition(".")
+            module = importlib.import_module(f"mqncqr.{module_name}")
+            if not hasattr(module, name):
+                raise SystemExit(f"mqncqr.{module_name} has no constant {name}")
+            saved.append((module, name, getattr(module, name)))
+            setattr(module, name, value)
+        yield
+    finally:
+        for module, name, value in reversed(saved):
+            setattr(module, name, value)
+
+
+def run(case_name: str, field: str, values: list, calls: int, patches: dict | None = None
+        ) -> dict:
     case = bench.CASES[case_name]
     from mqncqr.train import request_cpu_devices  # here: older trees lack it (commit_ab.py)
 
     programs = {}
     request_cpu_devices(max(values) if field == "batch_devices" else case.batch_devices)
     for value in values:
-        fn, args, steps = program(dataclasses.replace(case, batch_devices=value) if field ==
-                                  "batch_devices" else dataclasses.replace(
-                                      case, overrides=case.overrides + ((field, value),)))
+        if "." in field:  # a module constant, while this value's program is compiled
+            with constants({**(patches or {}), field: value}):
+                fn, args, steps = program(case)
+        else:
+            with constants(patches or {}):
+                fn, args, steps = program(dataclasses.replace(case, batch_devices=value)
+                                          if field == "batch_devices" else dataclasses.replace(
+                                              case, overrides=case.overrides + ((field, value),)))
         programs[str(value)] = (fn, args)
     timings = bench.paired_ms(programs, calls)
     for value, timing in timings.items():
@@ -60,19 +92,28 @@ def run(case_name: str, field: str, values: list, calls: int) -> dict:
         print(f"{case_name} {field}={value}: {timing['updates_per_s']:.3f} updates/s "
               f"(median of {calls} calls)", flush=True)
     return {"case": case_name, "field": field, "values": values, "calls": calls,
-            "timings": timings, "machine": bench.machine()}
+            "patches": patches or {}, "timings": timings, "machine": bench.machine()}
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--case", required=True, choices=list(bench.CASES))
-    parser.add_argument("--field", required=True, help="a field of the case's config")
+    parser.add_argument("--field", required=True, help="a field of the case's config, "
+                        "batch_devices, or a module constant (networks.BLOCK_MIN_ROWS)")
+    parser.add_argument("--patch", nargs="*", default=[], metavar="MODULE.NAME=JSON",
+                        help="module constants set for every value's program")
     parser.add_argument("--values", required=True, nargs="+", type=_parse,
                         help="values to compare (JSON: 1, 8, \"bfloat16\", true)")
     parser.add_argument("--calls", type=int, default=8, help="timed calls per value")
     parser.add_argument("--json", help="write the timings here")
     args = parser.parse_args()
-    result = run(args.case, args.field, args.values, args.calls)
+    patches = {}
+    for item in args.patch:
+        name, sep, value = item.partition("=")
+        if not sep or "." not in name:
+            parser.error(f"--patch takes MODULE.NAME=VALUE, got {item!r}")
+        patches[name] = _parse(value)
+    result = run(args.case, args.field, args.values, args.calls, patches)
     if args.json:
         write_json_atomic(args.json, result)
 
