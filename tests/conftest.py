@@ -34,27 +34,23 @@ for _name, _value in _CACHE_SETTINGS.items():
     # own process then finds in the cache
     os.environ[_name.upper()] = str(_value)
 
-# One CPU device, as a user's 1-device run has: unused CPU devices slow a program that runs on
-# one (the two-paths learning test took 199 s with 4 against 177 s with 1, one core each).
-# The tests of a minibatch split across devices (`batch_devices`, whose `auto` takes 4 or 8
-# on a CPU) are marked `cpu_devices(n)` and run in pytest processes of their own with n
-# devices, which test_batch_devices.py starts and which set MQNCQR_TEST_CPU_DEVICES.
-CPU_DEVICES = int(os.environ.get("MQNCQR_TEST_CPU_DEVICES", "1"))
+# four CPU devices, so that a minibatch split across 2 and across 4 (`batch_devices`, whose
+# `auto` takes 4 or 8 on a CPU) is tested in this process; every other program runs on the
+# first, as it would without them. (8 would slow the suite's 1-device programs, so the split
+# across 8 is tested in a pytest process of its own, which sets MQNCQR_TEST_CPU_DEVICES.)
+CPU_DEVICES = int(os.environ.get("MQNCQR_TEST_CPU_DEVICES", "4"))
 jax.config.update("jax_num_cpu_devices", CPU_DEVICES)
 os.environ["JAX_NUM_CPU_DEVICES"] = str(CPU_DEVICES)  # and in the processes a test starts
-
-
-def pytest_configure(config):
-    config.addinivalue_line("markers", "cpu_devices(n): runs only in a pytest process whose "
-                            "JAX has n CPU devices (unmarked: 1)")
 
 
 @pytest.fixture(autouse=True)
 def _one_core_per_worker(monkeypatch):
     """`--batch-devices auto` sees one usable core: the suite's two workers take one core
-    each, and splitting a worker's batch across both would make the workers compete (the
-    two-paths tests, whose update auto splits, took minutes longer so). The tests of auto
-    itself patch it back."""
+    each, and splitting a worker's batch across both would make the workers compete. The
+    tests of auto itself patch it back. (Module-scoped fixtures are built before this
+    function-scoped patch, so the two-paths learning runs do split across the 4 devices;
+    against one device in a 1-device process, with both workers busy, the two modules took
+    the same time: 217 and 220 s against 223 and 218, session 15, scratch timing.)"""
     from mqncqr import train
 
     monkeypatch.setattr(train, "usable_cores", lambda: 1)
@@ -106,21 +102,11 @@ def iqn_params():
 # The suite runs on 2 workers (pytest-xdist, `--dist loadscope`: a module's tests stay on one
 # worker so that its fixtures are built once), and a worker takes modules in collection
 # order. These take minutes each, so they start first and the rest fills the other worker.
-LONGEST_FIRST = ("test_two_paths.py", "test_two_paths_cvar.py", "test_batch_devices.py",
-                 "test_two_paths_baselines.py", "test_workflow.py", "test_mqn_cqr_update.py")
+LONGEST_FIRST = ("test_two_paths.py", "test_two_paths_cvar.py", "test_two_paths_baselines.py",
+                 "test_workflow.py", "test_mqn_cqr_update.py")
 
 
-def pytest_collection_modifyitems(config, items):
-    """The longest modules first; the tests for another device count than this process's JAX
-    has (`cpu_devices(n)`) deselected, not skipped: they run in a process of their own."""
-    def wanted(item) -> int:
-        marker = item.get_closest_marker("cpu_devices")
-        return marker.args[0] if marker else 1
-
-    other = [item for item in items if wanted(item) != CPU_DEVICES]
-    if other:
-        config.hook.pytest_deselected(items=other)
-        items[:] = [item for item in items if wanted(item) == CPU_DEVICES]
+def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: same order within
 

@@ -1,8 +1,6 @@
 """`batch_devices`: each minibatch split across devices in one SPMD program gives the
 single-device updates (to float rounding), compiles once, and refuses what it cannot split.
-The tests marked `cpu_devices(n)` run in a pytest process whose JAX has n CPU devices, which
-the first test starts (JAX's device count is fixed once it starts; conftest gives the suite's
-own processes one)."""
+(conftest gives this process four CPU devices.)"""
 
 from __future__ import annotations
 
@@ -32,19 +30,6 @@ from mqncqr.train import (
 )
 
 UPDATES, CALLS = 4, 2
-SPLIT_PROCESSES = (4, 8)  # the CPU device counts of the processes the tests below run in
-
-
-@pytest.mark.parametrize("devices", SPLIT_PROCESSES)
-def test_the_split_tests_in_a_process_with_that_many_cpu_devices(devices):
-    """This module's `cpu_devices(devices)` tests, in a pytest process of their own."""
-    env = dict(os.environ, MQNCQR_TEST_CPU_DEVICES=str(devices))
-    done = subprocess.run([sys.executable, "-m", "pytest", "-o", "addopts=", "-q", "-p",
-                           "no:cacheprovider", "-rs", __file__], env=env, capture_output=True,
-                          text=True, timeout=1200, cwd=os.path.dirname(__file__))
-    summary = done.stdout.strip().splitlines()[-1] if done.stdout.strip() else done.stderr
-    assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-2000:]
-    assert " passed" in summary and "skipped" not in summary and "failed" not in summary, summary
 
 
 def _train_chunks(algo_name: str, overrides: dict, devices: int, seeds: int | None = None):
@@ -85,16 +70,17 @@ CASES = {
 }
 
 
-# 4 devices for the paper path (auto takes 4 or 8 on a CPU), 2 for the others, in the
-# process with 4; 8 (auto's choice at hopper sizes: 4 states of the 32 per device, blocks of
-# one state) in the process with 8
-SPLITS = [pytest.param(name, 4 if name == "mqn-cqr-paper-blocked" else 2,
-                       marks=pytest.mark.cpu_devices(4)) for name in CASES]
-SPLITS.append(pytest.param("mqn-cqr-paper-blocked", 8, marks=pytest.mark.cpu_devices(8)))
+# 4 devices for the paper path (auto takes 4 or 8 on a CPU), 2 for the others; 8 (auto's
+# choice at hopper sizes: 4 states of the 32 per device, blocks of one state) only in a
+# process with 8 devices (test_the_split_across_eight_devices_in_a_process_of_its_own)
+SPLITS = [(name, 4 if name == "mqn-cqr-paper-blocked" else 2) for name in CASES]
+SPLITS.append(("mqn-cqr-paper-blocked", 8))
 
 
 @pytest.mark.parametrize("name, devices", SPLITS)
 def test_a_batch_split_across_devices_gives_the_one_device_updates(name, devices, monkeypatch):
+    if devices > len(jax.devices()):
+        pytest.skip(f"{devices} devices: run in a process of its own (the next test)")
     monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)  # blocks of the tiny batch: 4 of 8
     monkeypatch.setattr(networks, "BLOCK_MIN_ELEMENTS", 1)
     algo_name, overrides, seeds = CASES[name]
@@ -119,7 +105,18 @@ def test_a_batch_split_across_devices_gives_the_one_device_updates(name, devices
     assert int(np.max(np.asarray(split_state.step))) == UPDATES * CALLS
 
 
-@pytest.mark.cpu_devices(4)
+def test_the_split_across_eight_devices_in_a_process_of_its_own():
+    """The 8-device case of the test above, in a pytest process whose JAX has 8 CPU devices
+    (this one has conftest's 4: JAX's device count is fixed once it starts)."""
+    selected = (f"{__file__}::test_a_batch_split_across_devices_gives_the_one_device_updates"
+                "[mqn-cqr-paper-blocked-8]")
+    env = dict(os.environ, MQNCQR_TEST_CPU_DEVICES="8")
+    done = subprocess.run([sys.executable, "-m", "pytest", "-o", "addopts=", "-q", "-p",
+                           "no:cacheprovider", "-rs", selected], env=env, capture_output=True,
+                          text=True, timeout=600, cwd=os.path.dirname(__file__))
+    assert done.returncode == 0 and "1 passed" in done.stdout, done.stdout[-3000:]
+
+
 def test_batch_mesh_refuses_what_it_cannot_split():
     assert batch_mesh(1, 32) is None
     assert batch_mesh(2, 32).devices.shape == (2,)
@@ -132,7 +129,6 @@ def test_batch_mesh_refuses_what_it_cannot_split():
             RunArgs(batch_devices=bad).validate()
 
 
-@pytest.mark.cpu_devices(4)
 def test_auto_splits_the_algorithms_that_gain_from_their_size_on(monkeypatch):
     monkeypatch.setattr(train_module, "usable_cores", lambda: 2)  # conftest's 1 undone
     task = get_task("two-paths")
@@ -150,7 +146,7 @@ def test_auto_splits_the_algorithms_that_gain_from_their_size_on(monkeypatch):
                               *dims) == 1
     assert auto_batch_devices(at((0.0, 2), (0.0, 4)), config, *dims) == 4  # the last reached
     assert auto_batch_devices(at((0.0, 2), (1.01 * gflop, 4)), config, *dims) == 2
-    # what the CLI asks JAX for, and what a run gets where JAX has fewer (this process's 4)
+    # what the CLI asks JAX for, and what a run gets where JAX has fewer (conftest's 4)
     assert auto_split_devices(at((0.0, 2), (0.0, 8)), config, *dims) == 8
     assert auto_batch_devices(at((0.0, 2), (0.0, 8)), config, *dims) == 2
     for name in ("cql", "oraac", "bc"):  # measured not to gain: no extra devices either
@@ -179,9 +175,8 @@ def test_auto_split_devices_leaves_jax_unstarted():
     assert wanted > 1 and have == wanted  # two-paths' update is split by default
 
 
-@pytest.mark.cpu_devices(4)
 def test_cli_trains_on_two_devices_and_records_it(tmp_path, capsys):
-    assert len(jax.devices()) == 4  # JAX started with four: fixed from here on
+    assert len(jax.devices()) == 4  # JAX started with conftest's four: fixed from here on
     out = tmp_path / "two"
     code, printed, err = run_cli(["train", "--dataset", "two-paths", "--dataset-size", "500",
                                   "--steps", "20", "--scan-steps", "10", "--eval-every", "0",
@@ -201,7 +196,6 @@ def test_cli_trains_on_two_devices_and_records_it(tmp_path, capsys):
     assert not (tmp_path / "eight").exists()
 
 
-@pytest.mark.cpu_devices(4)
 def test_cli_auto_records_what_it_chose(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(train_module, "usable_cores", lambda: 2)  # conftest's 1 undone
     out = tmp_path / "auto"
