@@ -175,3 +175,19 @@ def test_collect_cli_work_that_is_a_file_is_one_line(sub, tmp_path, capsys, no_t
                                  "--out", str(afile / "c.hdf5")], capsys)
     assert_one_line_error(code, err, "--out", "not a directory")
     assert afile.read_bytes() == b"keep me"
+
+
+def test_every_flag_collect_names_in_its_errors_is_one_of_its_flags(capsys):
+    """COLLECT_FLAGS (SACConfig field -> the flag that sets it) names real flags of real
+    fields, so a refusal never points at a flag that does not exist."""
+    import dataclasses
+
+    from mqncqr.cli import COLLECT_FLAGS
+
+    with pytest.raises(SystemExit):
+        main(["collect", "--help"])
+    usage = capsys.readouterr().out
+    fields = {f.name for f in dataclasses.fields(SACConfig)}
+    for field, flag in COLLECT_FLAGS.items():
+        assert field in fields, field
+        assert flag in usage.split(), flag
