@@ -77,14 +77,15 @@ def run(case_name: str, field: str, values: list, calls: int, patches: dict | No
     programs = {}
     request_cpu_devices(max(values) if field == "batch_devices" else case.batch_devices)
     for value in values:
-        if "." in field:  # a module constant, while this value's program is compiled
-            with constants({**(patches or {}), field: value}):
-                fn, args, steps = program(case)
+        patched, arm = dict(patches or {}), case
+        if "." in field:  # a module constant, set while this value's program is compiled
+            patched[field] = value
+        elif field == "batch_devices":
+            arm = dataclasses.replace(case, batch_devices=value)
         else:
-            with constants(patches or {}):
-                fn, args, steps = program(dataclasses.replace(case, batch_devices=value)
-                                          if field == "batch_devices" else dataclasses.replace(
-                                              case, overrides=case.overrides + ((field, value),)))
+            arm = dataclasses.replace(case, overrides=case.overrides + ((field, value),))
+        with constants(patched):
+            fn, args, steps = program(arm)
         programs[str(value)] = (fn, args)
     timings = bench.paired_ms(programs, calls)
     for value, timing in timings.items():

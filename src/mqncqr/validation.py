@@ -13,28 +13,24 @@ class FieldError(ValueError):
     which knows the flag that set the field, can name the flag instead (:meth:`for_flags`)."""
 
     def __init__(self, field: str, value, why: str):
-        super().__init__(f"{field}={value!r} {why}" if isinstance(value, str)
-                         else f"{field}={value} {why}")
         self.field, self.value, self.why = field, value, why
+        self.shown = repr(value) if isinstance(value, str) else str(value)
+        super().__init__(f"{field}={self.shown} {why}")
 
     def for_flags(self, flags: Mapping[str, str]) -> str:
         """The message with the fields named by their flags (`flags`: field -> flag): the bad
         field, and the snake_case fields its reason names; fields without a flag keep their
         names."""
-        def name(match: re.Match) -> str:
-            return flags.get(match.group(0), match.group(0))
-
-        value = repr(self.value) if isinstance(self.value, str) else self.value
-        why = re.sub(r"\b[a-z][a-z0-9]*(?:_[a-z0-9]+)+\b", name, self.why) if flags else self.why
-        field = flags.get(self.field)
-        return f"{field} {value} {why}" if field else f"{self.field}={value} {why}"
+        why = re.sub(r"\b[a-z][a-z0-9]*(?:_[a-z0-9]+)+\b",
+                     lambda match: flags.get(match.group(0), match.group(0)), self.why)
+        flag = flags.get(self.field)
+        return f"{flag} {self.shown} {why}" if flag else f"{self.field}={self.shown} {why}"
 
 
-def cli_flags(config, renamed: Mapping[str, str] | None = None) -> dict[str, str]:
+def cli_flags(config) -> dict[str, str]:
     """field -> flag for a config whose fields are flags of their own names (tyro's
-    `--field-name`), with `renamed` for a command that names some differently."""
-    flags = {f.name: "--" + f.name.replace("_", "-") for f in dataclasses.fields(config)}
-    return {**flags, **(renamed or {})}
+    `--field-name`, as `mqncqr train` parses them)."""
+    return {f.name: "--" + f.name.replace("_", "-") for f in dataclasses.fields(config)}
 
 
 def check_fields(config, counts=(), positive=(), unit=(), rates=(), nonnegative=()) -> None:

@@ -224,10 +224,10 @@ def load_minari(dataset_id: str) -> TransitionDataset:
     except ImportError:
         raise DatasetError(f"{source}: the minari package is not installed "
                            "(pip install 'mqncqr[minari]')") from None
+    download = "download it first with `minari download`, mqncqr never downloads at run time"
     if not minari_root().is_dir():  # Minari would make the folder: only read what is there
         raise DatasetError(f"{source}: no local Minari datasets ({minari_root()} does not "
-                           "exist); download it first with `minari download`, mqncqr never "
-                           "downloads at run time")
+                           f"exist); {download}")
     try:
         local = minari.list_local_datasets()
     except Exception as err:  # a damaged local directory
@@ -235,8 +235,7 @@ def load_minari(dataset_id: str) -> TransitionDataset:
                            f"({err})") from None
     if dataset_id not in local:
         raise DatasetError(f"{source}: not found among the local Minari datasets in "
-                           f"{minari_root()} (found: {sorted(local)[:10]}); download it "
-                           "first with `minari download`, mqncqr never downloads at run time")
+                           f"{minari_root()} (found: {sorted(local)[:10]}); {download}")
     try:
         dataset = minari.load_dataset(dataset_id)
         parts = {k: [] for k in ("observations", "actions", "rewards", "next_observations",
