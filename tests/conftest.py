@@ -8,6 +8,7 @@ the IQN ones by the library's own initialiser (the crossing test is about that i
 from __future__ import annotations
 
 import atexit
+import contextlib
 import os
 import shutil
 import tempfile
@@ -33,6 +34,28 @@ for _name, _value in _CACHE_SETTINGS.items():
     # and for the `mqncqr` processes a test starts (Ctrl-C): what they compile, the test's
     # own process then finds in the cache
     os.environ[_name.upper()] = str(_value)
+
+# Most of the suite's time is XLA compiling small programs that then run for milliseconds, and
+# LLVM's optimisation passes are 40% of such a compile (3.4 against 2.0 s for one program of
+# test_networks.py; the suite's worker time without the two-paths modules 1226 -> 879 s,
+# session 16). So the tests compile with XLA's optimisations off: the same program, in
+# machine code that runs slower and may round differently. The learning runs, whose programs run
+# for minutes (3.3x slower so), compile as users' programs do (`optimised_compiles`). The
+# processes a test starts inherit the setting, so that the compilation cache serves both.
+_FAST_COMPILES = "jax_disable_most_optimizations"
+jax.config.update(_FAST_COMPILES, True)
+os.environ[_FAST_COMPILES.upper()] = "1"
+
+
+@contextlib.contextmanager
+def optimised_compiles():
+    """Compile as outside the tests (XLA's default optimisations) within the block."""
+    jax.config.update(_FAST_COMPILES, False)
+    try:
+        yield
+    finally:
+        jax.config.update(_FAST_COMPILES, True)
+
 
 # four CPU devices, so that a minibatch split across 2 and across 4 (`batch_devices`, whose
 # `auto` takes 4 or 8 on a CPU) is tested in this process; every other program runs on the

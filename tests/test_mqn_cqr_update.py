@@ -384,12 +384,15 @@ def test_actor_risk_sum_in_blocks_equals_estimate_risk(overrides, monkeypatch):
     action = jnp.asarray(rng.uniform(-1, 1, (BATCH, ACT_DIM)), jnp.float32)
     key = jax.random.PRNGKey(9)
 
-    def reference(config, action):
+    def per_state(config, action):  # [B]
         risk = mqn_cqr.RiskMeasure.parse(config.risk)
         values = estimate_risk(config.critic_net, state.critic_params, obs, action, risk, key,
                                config.n_risk_quantiles, config.fraction_scheme,
                                config.released_cvar_clip)  # [E, B]
-        return jnp.sum(jnp.min(values, axis=0))
+        return jnp.min(values, axis=0)
+
+    def reference(config, action):
+        return jnp.sum(per_state(config, action))
 
     def blocked(config, action):
         risk = mqn_cqr.RiskMeasure.parse(config.risk)
@@ -403,9 +406,12 @@ def test_actor_risk_sum_in_blocks_equals_estimate_risk(overrides, monkeypatch):
         return jax.jit(jax.value_and_grad(lambda a: jnp.sin(fn(config, a))))(action)
 
     v_ref, g_ref = run(reference, _config(**overrides))
+    # the sum of B values can nearly cancel: its rounding scales with the values, not the sum
+    scale = float(jnp.sum(jnp.abs(jax.jit(per_state, static_argnums=0)(_config(**overrides),
+                                                                        action))))
     for blocks in (1, 4):
         v, g = run(blocked, _config(**overrides, critic_batch_blocks=blocks))
-        np.testing.assert_allclose(v, v_ref, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(v, v_ref, rtol=1e-5, atol=1e-6 * max(1.0, scale))
         np.testing.assert_allclose(g, g_ref, rtol=1e-4, atol=1e-6)
 
 

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import optimised_compiles
 
 from mqncqr.algos import get_algorithm
 from mqncqr.envs.two_paths import TwoPaths, make_dataset, true_cvar, true_quantile
@@ -80,7 +81,8 @@ def _train_two_paths(risk, tmp_path_factory, name="mqn-cqr", steps=None, **overr
                          eval_every=0))
     run = dataclasses.replace(run, steps=steps or run.steps)
     out = tmp_path_factory.mktemp(f"{name}-{risk.replace(':', '')}") / "run"
-    state, summary = train(algo, config, run, task.make_dataset(10_000, 0), task, out)
+    with optimised_compiles():  # thousands of updates: the compile pays for itself
+        state, summary = train(algo, config, run, task.make_dataset(10_000, 0), task, out)
     return algo, config, state, summary, out
 
 
