@@ -35,26 +35,55 @@ for _name, _value in _CACHE_SETTINGS.items():
     # own process then finds in the cache
     os.environ[_name.upper()] = str(_value)
 
-# Most of the suite's time is XLA compiling small programs that then run for milliseconds, and
-# LLVM's optimisation passes are 40% of such a compile (3.4 against 2.0 s for one program of
-# test_networks.py; the suite's worker time without the two-paths modules 1226 -> 879 s,
-# session 16). So the tests compile with XLA's optimisations off: the same program, in
-# machine code that runs slower and may round differently. The learning runs, whose programs run
-# for minutes (3.3x slower so), compile as users' programs do (`optimised_compiles`). The
-# processes a test starts inherit the setting, so that the compilation cache serves both.
+# Most of the suite's time is XLA compiling small programs that then run for milliseconds.
+# So the tests compile them with XLA's optimisations off (`jax_disable_most_optimizations`:
+# LLVM's passes) and with its older elementwise code generator (`xla_cpu_use_fusion_emitters`
+# off, the MLIR fusion emitters being slow to compile): the same program, in machine code
+# that runs slower and may round differently. One program of test_networks.py: 3.4 s to
+# compile as users' programs, 2.0 s without the optimisations, 0.9 s without both; the suite
+# took 919 s, then 789 s without the optimisations (session 16). The learning runs, whose
+# programs run for minutes (3.3x slower without the optimisations), compile as users'
+# programs do (`optimised_compiles`). The processes a test starts inherit the first setting.
 _FAST_COMPILES = "jax_disable_most_optimizations"
 jax.config.update(_FAST_COMPILES, True)
 os.environ[_FAST_COMPILES.upper()] = "1"
+_TEST_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+_fast_compiles = True
 
 
 @contextlib.contextmanager
 def optimised_compiles():
     """Compile as outside the tests (XLA's default optimisations) within the block."""
+    global _fast_compiles
     jax.config.update(_FAST_COMPILES, False)
+    _fast_compiles = False
     try:
         yield
     finally:
         jax.config.update(_FAST_COMPILES, True)
+        _fast_compiles = True
+
+
+def _add_test_compiler_options():
+    """Give every compilation `_TEST_COMPILER_OPTIONS` while `_fast_compiles` holds. JAX has
+    no setting for options of every compilation, so this wraps a private function; where that
+    changes, or XLA no longer knows an option, the tests compile without them."""
+    try:
+        from jax._src import compiler
+        original = compiler.get_compile_options
+    except (ImportError, AttributeError):
+        return
+
+    def get_compile_options(*args, env_options_overrides=None, **kwargs):
+        if _fast_compiles:
+            env_options_overrides = {**_TEST_COMPILER_OPTIONS, **(env_options_overrides or {})}
+        return original(*args, env_options_overrides=env_options_overrides, **kwargs)
+
+    compiler.get_compile_options = get_compile_options
+    try:
+        jax.jit(lambda x: x + 1).lower(np.float32(1)).compile()
+    except Exception:  # noqa: BLE001 - any failure: compile as without the options
+        compiler.get_compile_options = original
 
 
 # four CPU devices, so that a minibatch split across 2 and across 4 (`batch_devices`, whose
@@ -64,6 +93,7 @@ def optimised_compiles():
 CPU_DEVICES = int(os.environ.get("MQNCQR_TEST_CPU_DEVICES", "4"))
 jax.config.update("jax_num_cpu_devices", CPU_DEVICES)
 os.environ["JAX_NUM_CPU_DEVICES"] = str(CPU_DEVICES)  # and in the processes a test starts
+_add_test_compiler_options()  # after the device count: its probe starts JAX's backend
 
 
 @pytest.fixture(autouse=True)
