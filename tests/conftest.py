@@ -41,9 +41,10 @@ for _name, _value in _CACHE_SETTINGS.items():
 # off, the MLIR fusion emitters being slow to compile): the same program, in machine code
 # that runs slower and may round differently. One program of test_networks.py: 3.4 s to
 # compile as users' programs, 2.0 s without the optimisations, 0.9 s without both; the suite
-# took 919 s, then 789 s without the optimisations (session 16). The learning runs, whose
-# programs run for minutes (3.3x slower without the optimisations), compile as users'
-# programs do (`optimised_compiles`). The processes a test starts inherit the first setting.
+# took 919 s, 789 s without the optimisations, 564 s without both (session 16, one run
+# each). The learning runs, whose programs run for minutes (3.3x slower without the
+# optimisations), compile as users' programs do (`optimised_compiles`). The processes a test
+# starts inherit the first setting.
 _FAST_COMPILES = "jax_disable_most_optimizations"
 jax.config.update(_FAST_COMPILES, True)
 os.environ[_FAST_COMPILES.upper()] = "1"

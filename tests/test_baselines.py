@@ -252,12 +252,20 @@ def test_bc_log_likelihood_matches_numpy(seed):
 
 
 def test_bc_actions_on_the_box_edge_stay_finite_and_bc_learns_a_constant_action():
-    config = bc.BCConfig(actor_hidden=16, batch_size=BATCH, actor_lr=1e-2)
+    # The likelihood of one action grows without bound as log_std falls, so Adam at 1e-2
+    # oscillates about it: after 300 steps the action was off by 0.02-0.18 depending on the
+    # float rounding of the run (the device count, XLA's code generator). At 1e-3 for 3000
+    # steps it is off by 0.011 under both.
+    config = bc.BCConfig(actor_hidden=16, batch_size=BATCH, actor_lr=1e-3)
     state = bc.init(config, OBS_DIM, ACT_DIM, jax.random.PRNGKey(0))
     batch = _batch(0)._replace(actions=jnp.tile(jnp.array([[1.0, -0.4]]), (BATCH, 1)))
-    step = jax.jit(lambda s, b: bc.update(config, s, b, None))
-    for _ in range(300):
-        state, metrics = step(state, batch)
+
+    @jax.jit
+    def train(state):
+        return jax.lax.scan(lambda s, _: bc.update(config, s, batch, None), state, None, 3000)
+
+    state, metrics = train(state)
+    metrics = jax.tree.map(lambda x: x[-1], metrics)
     assert np.isfinite(float(metrics["actor_loss"]))
     action = np.asarray(get_algorithm("bc").act(config, state, batch.obs))
     np.testing.assert_allclose(action, np.asarray(batch.actions), atol=0.05)
