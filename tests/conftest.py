@@ -46,23 +46,31 @@ for _name, _value in _CACHE_SETTINGS.items():
 # optimisations), compile as users' programs do (`optimised_compiles`). The processes a test
 # starts inherit the first setting.
 _FAST_COMPILES = "jax_disable_most_optimizations"
-jax.config.update(_FAST_COMPILES, True)
-os.environ[_FAST_COMPILES.upper()] = "1"
 _TEST_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 _fast_compiles = True
+
+
+def _set_fast_compiles(on: bool):
+    global _fast_compiles
+    _fast_compiles = on
+    try:
+        jax.config.update(_FAST_COMPILES, on)
+    except AttributeError:  # a JAX without this setting: compile with the optimisations
+        pass
+
+
+_set_fast_compiles(True)
+os.environ[_FAST_COMPILES.upper()] = "1"
 
 
 @contextlib.contextmanager
 def optimised_compiles():
     """Compile as outside the tests (XLA's default optimisations) within the block."""
-    global _fast_compiles
-    jax.config.update(_FAST_COMPILES, False)
-    _fast_compiles = False
+    _set_fast_compiles(False)
     try:
         yield
     finally:
-        jax.config.update(_FAST_COMPILES, True)
-        _fast_compiles = True
+        _set_fast_compiles(True)
 
 
 def _add_test_compiler_options():
