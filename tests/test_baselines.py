@@ -265,8 +265,7 @@ def test_bc_actions_on_the_box_edge_stay_finite_and_bc_learns_a_constant_action(
         return jax.lax.scan(lambda s, _: bc.update(config, s, batch, None), state, None, 3000)
 
     state, metrics = train(state)
-    metrics = jax.tree.map(lambda x: x[-1], metrics)
-    assert np.isfinite(float(metrics["actor_loss"]))
+    assert np.isfinite(np.asarray(metrics["actor_loss"])).all()  # at every step
     action = np.asarray(get_algorithm("bc").act(config, state, batch.obs))
     np.testing.assert_allclose(action, np.asarray(batch.actions), atol=0.05)
 

@@ -407,8 +407,7 @@ def test_actor_risk_sum_in_blocks_equals_estimate_risk(overrides, monkeypatch):
 
     v_ref, g_ref = run(reference, _config(**overrides))
     # the sum of B values can nearly cancel: its rounding scales with the values, not the sum
-    scale = float(jnp.sum(jnp.abs(jax.jit(per_state, static_argnums=0)(_config(**overrides),
-                                                                        action))))
+    scale = float(jnp.sum(jnp.abs(per_state(_config(**overrides), action))))
     for blocks in (1, 4):
         v, g = run(blocked, _config(**overrides, critic_batch_blocks=blocks))
         np.testing.assert_allclose(v, v_ref, rtol=1e-5, atol=1e-6 * max(1.0, scale))
