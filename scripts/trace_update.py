@@ -12,8 +12,11 @@ script traces the very program `mqncqr bench` times (K updates in one `lax.scan`
 * how many ops were in flight on average (summed op time / wall time): about 1 means the
   ops ran one after the other. An op's time is its span on the thread that ran it; a
   matmul fusion may use both cores inside that span, so this is not a core count;
-* the ops that took the most time, with the FLOP of the matmuls XLA fused into them
-  (counted once per op, not per loop iteration).
+* the ops that took the most time, how many times each ran per update (its loops: blocks x
+  visited fractions) and for how long per run, with the FLOP of the matmuls XLA fused into
+  them (counted once per run). The profiler adds a fixed cost to every op, so a small op's
+  time is inflated: judge a change that removes such ops by a paired A/B
+  (`scripts/bench_ab.py`), not by this sum (docs/performance.md).
 
 * the share of the traced time during which 0, 1, 2, ... ops were doing work at once, over
   all threads (a -Ndev case runs each device's program beside the others'; loops that
@@ -126,7 +129,7 @@ def trace(case_name: str, calls: int = 3, top: int = 25) -> dict:
             wall = time.perf_counter() - start
         path = glob.glob(f"{folder}/**/*.xplane.pb", recursive=True)[0]
         profile = jax.profiler.ProfileData.from_file(path)
-        per_op, spans, threads = collections.Counter(), [], set()
+        per_op, runs, spans, threads = collections.Counter(), collections.Counter(), [], set()
         for plane in profile.planes:
             for line in plane.lines:
                 if "XLAEigen" not in line.name and "PjRtCpuClient" not in line.name:
@@ -135,6 +138,7 @@ def trace(case_name: str, calls: int = 3, top: int = 25) -> dict:
                     if not event.name.startswith(("ThunkExecutor", "end:", "Threadpool",
                                                   "SlinkyThreadPool")):
                         per_op[event.name] += event.duration_ns
+                        runs[event.name] += 1
                         if not NOT_WORK.search(event.name):
                             spans.append((event.start_ns, event.start_ns + event.duration_ns))
                             threads.add(line.name)
@@ -148,7 +152,10 @@ def trace(case_name: str, calls: int = 3, top: int = 25) -> dict:
         op_name = re.sub(r"jit\([^)]*\)/", "", op_name.group(1)) if op_name else "?"
         ms = ns / updates / 1e6
         groups["/".join(_pass_of(op_name))] += ms
-        ops.append({"op": name, "ms_per_update": ms, "op_name": op_name,
+        # runs per update relate an op to the loops it sits in (blocks x visited fractions);
+        # the time per run of a small op is inflated by the profiler's own cost per op
+        ops.append({"op": name, "ms_per_update": ms, "runs_per_update": runs[name] / updates,
+                    "us_per_run": ns / runs[name] / 1e3, "op_name": op_name,
                     "fused_matmul_gflop_once": _dot_flops(body or line, shapes) / 1e9})
     in_flight = sum(per_op.values()) / 1e9 / wall
     return {"case": case_name, "batch_devices": case.batch_devices,
@@ -179,11 +186,13 @@ def main():
         f"{n}: {share:.0%}" for n, share in result["ops_running_share"].items()))
     for group, ms in result["by_pass_ms_per_update"].items():
         print(f"  {group:24s} {ms:7.1f} ms  {100 * ms / result['op_ms_per_update']:5.1f}%")
-    print("top ops (time per update; fused matmul GFLOP counted once per op):")
+    print("top ops (time per update, runs per update, time per run; fused matmul GFLOP "
+          "counted once per run):")
     for op in result["top_ops"]:
         once = op["fused_matmul_gflop_once"]
         gflop = f"{once:5.2f} GF" if once else " " * 8
-        print(f"  {op['ms_per_update']:7.2f} ms {gflop} {op['op']:28s} {op['op_name'][:90]}")
+        print(f"  {op['ms_per_update']:7.2f} ms {op['runs_per_update']:6.1f} x "
+              f"{op['us_per_run']:7.0f} us {gflop} {op['op']:28s} {op['op_name'][:80]}")
     if args.json:
         write_json_atomic(args.json, result)
 
