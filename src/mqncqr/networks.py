@@ -32,9 +32,11 @@ FLAT_Q_ROWS = True
 # How `Critic.read_index_reduced` back-propagates each fraction's column (the third layer's
 # LayerNorm, ReLU, 256 -> 1 output and non-negativity): "row-stats" keeps five numbers per
 # row from the forward loop, and the backward is elementwise work and column sums
-# (`ColumnByRows`; +1-5% paired on the `cql` penalty's cases, docs/performance.md);
+# (`ColumnByRows`; -1% to +7% paired over five cases, docs/performance.md);
 # "autodiff" recomputes the column's forward and lets JAX differentiate it
 COLUMN_BACKWARD = "row-stats"
+# the trunk's LayerNorms (flax's default), which `ColumnByRows` reproduces by hand
+LAYER_NORM_EPSILON = 1e-6
 
 
 def dense_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None,
@@ -118,11 +120,11 @@ class QuantileTrunk(nn.Module):
 
     def setup(self):
         self.Dense_0 = _dense(self.hidden, self.matmul_dtype)  # psi
-        self.LayerNorm_0 = nn.LayerNorm()
+        self.LayerNorm_0 = nn.LayerNorm(epsilon=LAYER_NORM_EPSILON)
         self.Dense_1 = _dense(self.hidden, self.matmul_dtype)  # phi
-        self.LayerNorm_1 = nn.LayerNorm()
+        self.LayerNorm_1 = nn.LayerNorm(epsilon=LAYER_NORM_EPSILON)
         self.Dense_2 = _dense(self.hidden, self.matmul_dtype, "mix")  # the product's layer
-        self.LayerNorm_2 = nn.LayerNorm()
+        self.LayerNorm_2 = nn.LayerNorm(epsilon=LAYER_NORM_EPSILON)
         self.Dense_3 = _dense(1)
 
     def state_action_features(self, obs, act):  # obs [..., S], act [..., A] -> psi [..., H]
@@ -505,9 +507,6 @@ def _column_sum_bwd(column, residuals, cotangent):
 weighted_column_sum.defvjp(_column_sum_fwd, _column_sum_bwd)
 
 
-LAYER_NORM_EPSILON = 1e-6  # flax's nn.LayerNorm default, which the trunk uses
-
-
 @dataclasses.dataclass(frozen=True)
 class ColumnByRows:
     """One trunk's column (LayerNorm_2, ReLU, Dense_3, then `nonneg`: "relu", "softplus" or
@@ -638,7 +637,6 @@ def _reduced_read_with_gradient(parts: _ColumnParts, params, obs, act, tau, weig
     xs, unpack = _state_blocks(parts, obs, act, tau, weights, data)
     first, last = _loop_range(weights)
     zeros = jax.tree.map(jnp.zeros_like, params)
-
     by_rows = parts.by_rows
 
     def block(carry, xs):
@@ -689,7 +687,8 @@ def _reduced_read_with_gradient(parts: _ColumnParts, params, obs, act, tau, weig
         return (outputs, stats, grads, total + value), None
 
     outputs = jnp.zeros((tau.shape[-1], b, m, parts.hidden), obs.dtype)  # [N, b, M, H]
-    stats = jnp.zeros((tau.shape[-1], b, m, 5 if by_rows else 0), obs.dtype)  # [N, b, M, 5]
+    width = 0 if by_rows is None else 5
+    stats = jnp.zeros((tau.shape[-1], b, m, width), obs.dtype)  # [N, b, M, 5]
     (_, _, grads, total), _ = jax.lax.scan(
         block, (outputs, stats, zeros, jnp.zeros((), obs.dtype)), xs)
     return total, grads
