@@ -8,6 +8,7 @@ import types
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from mqncqr import bench, cost
@@ -104,6 +105,49 @@ def test_by_fraction_flops_matches_the_third_layer_of_the_full_set_program():
     assert cost.by_fraction_flops(paper) == 0.0
     looped = dataclasses.replace(paper, penalty_in_prediction=False)
     assert cost.by_fraction_flops(looped) == column / 6 * 3 * (4.5 - 8)  # 1 action, not 6
+
+
+@pytest.mark.parametrize("devices,group", [(1, 32), (8, 4)])
+def test_window_flops_follow_the_binomial_law_of_the_cells_below_eta(devices, group):
+    """The actor's low-tail window: with sorted uniform fractions the cells below eta in one
+    state are Binomial(K, eta), and a block of g states needs the first max(1, max count)
+    columns (the bottom anchor), rounded up to a size of K/8, K/4, K/2 or K. The estimate
+    must match that closed form, for blocks of 32 states (one device) and of 4 (8 devices);
+    nothing is charged where the window is not used."""
+    from scipy.stats import binom
+
+    from mqncqr.algos import mqn_cqr
+
+    k, eta = 32, 0.1
+    config = mqn_cqr.MQNCQRConfig(**dict(bench.RELEASED_MQN), risk="cvar:0.1",
+                                  fraction_scheme="uniform", n_risk_quantiles=k)
+    cdf = binom.cdf(range(k + 1), k, eta) ** group  # P(max count <= m)
+    p_max = cdf - np.concatenate([[0.0], cdf[:-1]])  # P(max count = m)
+    sizes = (4, 8, 16, 32)
+    mean_size = sum(p * next(s for s in sizes if s >= max(1, m)) for m, p in enumerate(p_max))
+    per_fraction = 2.0 * 2 * 256 * (2 * 256**2 + 64 * 256)
+    estimate = cost.window_flops(config, devices, draws=4096)
+    assert estimate == pytest.approx(per_fraction * (mean_size - k), rel=0.02)
+    for spec in ("neutral", "cvar:0.5"):
+        assert cost.window_flops(dataclasses.replace(config, risk=spec), devices) == 0.0
+
+
+def test_window_flops_charge_what_xla_counts_per_fraction_of_the_actor_s_pass():
+    """Per fraction of the whole set, the actor's pass (forward and the actions' gradient)
+    costs about what `window_flops` charges for each skipped one (XLA's count, width 256)."""
+    from mqncqr.algos import mqn_cqr
+    from mqncqr.fractions import sample_fractions
+
+    config = mqn_cqr.MQNCQRConfig(**dict(bench.RELEASED_MQN), n_risk_quantiles=8, batch_size=8)
+    critic = config.critic_net
+    params = critic.init(jax.random.PRNGKey(0), 3, 2)
+    fractions = sample_fractions("iqn", jax.random.PRNGKey(1), 8, 8)
+    grad = jax.grad(lambda a: jnp.sum(critic.weighted_sum(params, jnp.ones((8, 3)), a, fractions,
+                                                          fractions.weights)))
+    analysis = jax.jit(grad).lower(jnp.zeros((8, 2))).cost_analysis()
+    analysis = analysis[0] if isinstance(analysis, list | tuple) else analysis
+    per_fraction = 2.0 * 2 * 8 * (2 * 256**2 + 64 * 256)
+    assert 8 * per_fraction <= analysis["flops"] <= 1.3 * 8 * per_fraction
 
 
 def test_the_by_fraction_gaps_run_three_third_layer_passes_per_fraction():

@@ -375,7 +375,9 @@ def test_critic_loss_equals_the_loss_written_out(overrides, monkeypatch):
 @pytest.mark.parametrize("overrides", [dict(risk="wang:-0.75"), RELEASED])
 def test_actor_risk_sum_in_blocks_equals_estimate_risk(overrides, monkeypatch):
     """`actor_risk_sum` (whole batch, and 4 blocks with its action gradient computed block by
-    block) against sum_s min_k estimate_risk(...): the same value and action gradient."""
+    block; reading the whole set, and for a low-tail risk only the window its weights need)
+    against sum_s min_k estimate_risk(...) of the whole set: the same value and action
+    gradient."""
     state = _initial_state("mqn")
     monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
     monkeypatch.setattr(networks, "BLOCK_MIN_ELEMENTS", 1)
@@ -400,12 +402,14 @@ def test_actor_risk_sum_in_blocks_equals_estimate_risk(overrides, monkeypatch):
             config.critic_net, risk, key, BATCH, config.n_risk_quantiles,
             config.fraction_scheme, config.released_cvar_clip)
         return mqn_cqr.actor_risk_sum(config, config.critic_net, state.critic_params, obs,
-                                      action, fractions, weights)
+                                      action, fractions, weights, risk.low_tail)
 
     def run(fn, config):
         return jax.jit(jax.value_and_grad(lambda a: jnp.sin(fn(config, a))))(action)
 
-    v_ref, g_ref = run(reference, _config(**overrides))
+    with monkeypatch.context() as patch:  # the reference reads the whole set
+        patch.setattr(networks, "WEIGHTED_SUM_WINDOW", False)
+        v_ref, g_ref = run(reference, _config(**overrides))
     # the sum of B values can nearly cancel: its rounding scales with the values, not the sum
     scale = float(jnp.sum(jnp.abs(per_state(_config(**overrides), action))))
     for blocks in (1, 4):

@@ -702,6 +702,100 @@ def test_read_index_reduced_never_visits_fractions_past_the_bottom_anchors_index
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
 
 
+@functools.partial(jax.jit, static_argnums=(0,))
+def _weighted_sums(kind, params, obs, act, tau, weights):
+    """(value, gradients in params and actions) of a function of sum_k w_k Z_k, read from the
+    whole set and through `weighted_sum`'s window."""
+    critic = _critic(kind=kind[0], anchor=kind[1], gap_weight=kind[2], nonneg=kind[3])
+    fractions = Fractions(tau, jnp.ones_like(tau), True)
+    whole = lambda p, a: jnp.sum(critic.quantiles(p, obs, a, fractions) * weights, -1)  # noqa: E731
+    window = lambda p, a: critic.weighted_sum(p, obs, a, fractions, weights,  # noqa: E731
+                                              window=True)
+    out = []
+    for read in (whole, window):
+        loss = lambda p, a, read=read: (  # noqa: E731
+            jnp.sum(jnp.sin(read(p, a)) * jnp.arange(1.0, 3.0)[:, None]), read(p, a))
+        (_, v), grads = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(params, act)
+        out.append((v, grads))
+    return out
+
+
+@pytest.mark.parametrize("kind", _KINDS)
+@settings(max_examples=4, deadline=None)
+@given(seed=SEEDS, data=st.data())
+def test_weighted_sum_through_a_window_equals_the_whole_set(mqn_params, iqn_params, kind, seed,
+                                                            data):
+    """sum_k w_k Z_k from the smallest window of 2, 4, 8 or 16 of the 16 fractions that holds
+    every weighted column: the same value and gradients (parameters and actions) as the whole
+    set's, for weights on any range of cells (a CVaR's low tail, a middle range, all)."""
+    n = 16
+    lo = data.draw(st.integers(0, n - 1))
+    hi = data.draw(st.integers(lo, n - 1))
+    params = iqn_params if kind[0] == "iqn" else mqn_params
+    rng = np.random.default_rng(seed)
+    obs = rng.standard_normal((5, OBS)).astype(np.float32)
+    act = rng.uniform(-1, 1, (5, ACT)).astype(np.float32)
+    tau = np.sort(rng.uniform(0.01, 0.99, (5, n)), axis=-1).astype(np.float32)
+    weights = rng.uniform(0.1, 1.0, (5, n)).astype(np.float32)
+    weights[:, :lo] = 0
+    weights[:, hi + 1:] = 0
+    (v_whole, g_whole), (v, g) = _weighted_sums(kind, params, obs, act, tau, weights)
+    assert v.shape == (2, 5)
+    np.testing.assert_allclose(v, v_whole, rtol=1e-5, atol=1e-5)
+    for a, b in zip(jax.tree.leaves(g_whole), jax.tree.leaves(g), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
+
+
+@pytest.mark.parametrize("cells", [1, 3, 4, 7])
+def test_weighted_sum_never_reads_fractions_past_its_window(mqn_params, cells):
+    """A CVaR-like weight on the lowest `cells` cells under the bottom anchor needs the first
+    `cells` columns: with the fractions past the smallest window of 2, 4, 8 or 16 that holds
+    them set to NaN, the value and the gradients are still the whole set's."""
+    rng = np.random.default_rng(cells)
+    obs = rng.standard_normal((5, OBS)).astype(np.float32)
+    act = rng.uniform(-1, 1, (5, ACT)).astype(np.float32)
+    tau = np.sort(rng.uniform(0.01, 0.99, (5, 16)), axis=-1).astype(np.float32)
+    weights = np.zeros((5, 16), np.float32)
+    weights[:, :cells] = 1.0 / cells
+    size = next(s for s in (2, 4, 8, 16) if s >= cells)
+    poisoned = tau.copy()
+    poisoned[:, size:] = np.nan
+    kind = ("mqn", "bottom", "count", "relu")
+    (v_whole, g_whole), _ = _weighted_sums(kind, mqn_params, obs, act, tau, weights)
+    _, (v, g) = _weighted_sums(kind, mqn_params, obs, act, poisoned, weights)
+    np.testing.assert_allclose(v, v_whole, rtol=1e-5, atol=1e-5)
+    for a, b in zip(jax.tree.leaves(g_whole), jax.tree.leaves(g), strict=True):
+        assert np.all(np.isfinite(b))
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
+
+
+def test_weighted_sum_under_a_vmap_equals_each_lane_alone(mqn_params):
+    """Under a vmap (over seeds) the window holds every lane's columns (`_loop_range`): each
+    lane's value and action gradient are its own, for lanes whose weights need 2, 5 and 11
+    columns."""
+    critic = _critic(anchor="bottom", gap_weight="count", nonneg="relu")
+    rng = np.random.default_rng(4)
+    obs = rng.standard_normal((3, 5, OBS)).astype(np.float32)
+    act = rng.uniform(-1, 1, (3, 5, ACT)).astype(np.float32)
+    tau = np.sort(rng.uniform(0.01, 0.99, (3, 5, 16)), axis=-1).astype(np.float32)
+    weights = np.zeros((3, 5, 16), np.float32)
+    for lane, cells in enumerate((2, 5, 11)):
+        weights[lane, :, :cells] = 1.0 / cells
+
+    def lane(o, a, t, w):
+        f = lambda a: jnp.sum(jnp.sin(critic.weighted_sum(  # noqa: E731
+            mqn_params, o, a, Fractions(t, jnp.ones_like(t), True), w, window=True)))
+        return jax.value_and_grad(f)(a)
+
+    together = jax.jit(jax.vmap(lane))(obs, act, tau, weights)
+    for i in range(3):
+        alone = jax.jit(lane)(obs[i], act[i], tau[i], weights[i])
+        for a, b in zip(jax.tree.leaves(alone),
+                        jax.tree.leaves(jax.tree.map(lambda x, i=i: x[i], together)),
+                        strict=True):
+            np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(a).max()))
+
+
 @settings(max_examples=10, deadline=None)
 @given(data=st.data())
 def test_weighted_column_sum_gradients_match_the_direct_sum(data):

@@ -324,3 +324,16 @@ def test_width_cvar_from_partial_set_matches_dense_average(anchor):
         value = np.asarray(est[str(eta)])
         assert value.shape == reference.shape
         assert np.all(np.abs(value - reference) <= 5e-3 * spread), eta
+
+
+def test_only_a_low_tail_cvar_lets_a_reader_skip_cells():
+    """`low_tail` (a reader of a full set may skip the cells the weights leave at zero) holds
+    for CVaR_eta with eta <= 0.25, whose full-set weights are zero above eta, and for no
+    measure that weights every cell."""
+    assert RiskMeasure.parse("cvar:0.1").low_tail and RiskMeasure.parse("cvar:0.25").low_tail
+    for spec in ("cvar:0.5", "cvar:1", "neutral", "wang:-0.75", "cpw:0.71", "pow:-2"):
+        assert not RiskMeasure.parse(spec).low_tail, spec
+    fractions = sample_fractions("iqn", _key(3), 4, 64)
+    weights = np.asarray(full_set_weights(RiskMeasure.parse("cvar:0.1"), fractions))
+    assert np.all(weights[np.asarray(fractions.tau) >= 0.1] == 0)
+

@@ -80,6 +80,10 @@ CASES = {
                              scan_steps=8),
     "mqn-cqr-paper": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items())),
     "mqn-cqr-paper-default": Case("mqn-cqr", (("penalty", "paper"),)),
+    # the paper's risk-averse actor (CVaR_0.1) on the released MQN: its full set's weights
+    # need only the columns below 0.1 (`networks.Critic.weighted_sum`)
+    "mqn-cqr-paper-cvar": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper",
+                                                     risk="cvar:0.1").items())),
     # the same with bf16 matmuls (fp32 accumulation): does reduced precision pay here?
     "mqn-cqr-cql-fast-bf16": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8),
                                               ("matmul_dtype", "bfloat16")), scan_steps=8),
@@ -110,7 +114,8 @@ CASES = {
 # the same split across 2, 4 and 8 CPU devices (`--batch-devices`; 8 is what `auto` takes
 # for these on a CPU with 2 or more cores), whose programs run side by side on the cores (one
 # device uses them all)
-for _name in ("mqn-cqr-cql", "mqn-cqr-cql-fast", "mqn-cqr-paper", "mqn-cqr-paper-5seeds"):
+for _name in ("mqn-cqr-cql", "mqn-cqr-cql-fast", "mqn-cqr-paper", "mqn-cqr-paper-5seeds",
+              "mqn-cqr-paper-cvar"):
     for _devices in (2, 4, 8):
         CASES[f"{_name}-{_devices}dev"] = dataclasses.replace(CASES[_name],
                                                               batch_devices=_devices)
@@ -238,7 +243,7 @@ def bench_case(name: str, case: Case, scan_steps: int | None = None, repeats: in
     seeds = case.seeds if case.seeds > 1 else None
     head = jax.tree.map(lambda x: x[: config.batch_size], data)
     one = jax.tree.map(lambda x: x[0], state) if seeds else state
-    full_set, flops = expected_update_flops(algo, config, one, head)
+    full_set, flops = expected_update_flops(algo, config, one, head, case.batch_devices)
     mesh = batch_mesh(case.batch_devices, config.batch_size)
     state, data = replicated((state, data), mesh)
     options = compiler_options(algo, config, case.batch_devices, data.obs.shape[-1],

@@ -61,7 +61,41 @@ def by_fraction_flops(config) -> float | None:
     return column * 3 * (visited - n_set)
 
 
-def expected_update_flops(algo, config, state, batch) -> tuple[float | None, float | None]:
+def window_flops(config, batch_devices: int = 1, draws: int = 512) -> float:
+    """Expected FLOP the actor's low-tail window skips (<= 0; `networks.Critic.weighted_sum`,
+    which XLA's cost analysis counts at its largest branch, the whole set). Each block of
+    states reads the smallest window that holds its weighted columns, so the window's mean
+    size is estimated from `draws` blocks of fractions drawn as the update draws them (the
+    same functions), the blocks as `mqn_cqr.actor_risk_sum` and `blocks.per_device` make
+    them. Per skipped fraction: both critics' third-layer matmul and its input gradient and
+    the fraction embedding's layer on every state (the actor's pass differentiates the
+    actions only)."""
+    from mqncqr import networks
+    from mqncqr.risk import RiskMeasure, risk_fractions
+
+    risk = RiskMeasure.parse(getattr(config, "risk", "neutral"))
+    if not (hasattr(config, "n_risk_quantiles") and risk.low_tail
+            and networks.WEIGHTED_SUM_WINDOW and config.n_risk_quantiles >= 8):
+        return 0.0
+    critic, batch, k = config.critic_net, config.batch_size, config.n_risk_quantiles
+    blocks = networks.block_count(batch, k, config.critic_batch_blocks, width=config.hidden)
+    split = batch_devices if batch % (batch_devices * blocks) == 0 else 1
+    group = batch // (blocks * split)
+    fractions, weights = risk_fractions(critic, risk, jax.random.PRNGKey(0), draws * group, k,
+                                        config.fraction_scheme, config.released_cvar_clip)
+    if not fractions.full:
+        return 0.0
+    c = critic.column_weights(fractions.tau, weights).reshape(draws, group, k)
+    first, last = jax.vmap(networks._column_range)(c)  # [draws] each
+    sizes = networks.window_sizes(k)
+    mean_size = float(jnp.mean(jnp.asarray(sizes)[networks.window_branch(sizes, first, last)]))
+    ensemble, h = 2, config.hidden
+    per_fraction = 2.0 * ensemble * batch * (2 * h * h + config.embed_dim * h)
+    return per_fraction * (mean_size - k)
+
+
+def expected_update_flops(algo, config, state, batch, batch_devices: int = 1
+                          ) -> tuple[float | None, float | None]:
     """(FLOP of the full-set program, FLOP one update runs on average) of one unvmapped
     `state` and minibatch; None where the cost analysis or the loop's trip count is unknown.
 
@@ -69,10 +103,13 @@ def expected_update_flops(algo, config, state, batch) -> tuple[float | None, flo
     by-fraction penalties are counted on the equivalent full-set program (the chunks'
     recomputation is not counted; the by-fraction loop's difference is added); so are the
     critic's blocks of the batch, counted as the whole batch at once: the same work, since
-    each block's gradient is computed with its value, nothing recomputed."""
+    each block's gradient is computed with its value, nothing recomputed. The actor's
+    low-tail window is counted at its expected size (`window_flops`)."""
     full_set = update_flops(algo, _full_set_config(config), state, batch, jax.random.PRNGKey(0))
     loop = by_fraction_flops(config)
-    return full_set, None if full_set is None or loop is None else full_set + loop
+    if full_set is None or loop is None:
+        return full_set, None
+    return full_set, full_set + loop + window_flops(config, batch_devices)
 
 
 def matmul_flops(jaxpr) -> float:
@@ -107,7 +144,8 @@ def update_matmul_flops(algo, config, obs_dim: int, act_dim: int) -> float:
     without starting JAX's backend: the CLI chooses the number of CPU devices by it, which
     must be set before. The by-fraction penalty is counted as in `expected_update_flops`
     (its full-set program plus the loop's expected difference; the median anchor, whose
-    trip count has no closed form, as the full set)."""
+    trip count has no closed form, as the full set); the actor's low-tail window is counted
+    at the whole set, as when the device rule's steps were measured."""
     flops_config = _full_set_config(config)
     key = jax.ShapeDtypeStruct((2,), jnp.uint32)
     state = jax.eval_shape(lambda k: algo.init(flops_config, obs_dim, act_dim, k), key)

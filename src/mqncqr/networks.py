@@ -37,6 +37,10 @@ FLAT_Q_ROWS = True
 COLUMN_BACKWARD = "row-stats"
 # the trunk's LayerNorms (flax's default), which `ColumnByRows` reproduces by hand
 LAYER_NORM_EPSILON = 1e-6
+# Critic.weighted_sum(window=True) on a full set: evaluate only the smallest window of
+# fractions, of N/8, N/4, N/2 or N, that holds every weighted column (True), or the whole set
+# (False; for A/Bs)
+WEIGHTED_SUM_WINDOW = True
 
 
 def dense_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None,
@@ -372,11 +376,70 @@ class Critic:
         the gaps). tau [..., N], index an int or an array of tau's lead shape -> [..., N]."""
         one_hot = jnp.broadcast_to(jax.nn.one_hot(index, tau.shape[-1], dtype=tau.dtype),
                                    tau.shape)
+        return self.column_weights(tau, one_hot)
+
+    def column_weights(self, tau, weights):
+        """c with sum_k weights_k Z(tau)_k = sum_k weights_k base + sum_j c_j column_j: the
+        transpose of the offsets' linear map applied to the weights (an IQN's columns are its
+        quantiles: c = weights). tau, weights [..., N] -> [..., N]."""
         if self.kind == "iqn":
-            return one_hot
+            return jnp.broadcast_to(weights, jnp.broadcast_shapes(tau.shape, weights.shape))
         offsets = lambda g: mqn_offsets(g, tau, self.anchor, self.gap_weight,  # noqa: E731
                                         self.gap_scale)
-        return jax.vjp(offsets, jnp.zeros_like(tau))[1](one_hot)[0]
+        primal = jnp.zeros(jnp.broadcast_shapes(tau.shape, weights.shape), tau.dtype)
+        return jax.vjp(offsets, primal)[1](jnp.broadcast_to(weights, primal.shape))[0]
+
+    def weighted_sum(self, params, obs, act, fractions: Fractions, weights, window: bool = False):
+        """sum_k weights_k Z(s, a, tau_k) for every ensemble member (a risk value). obs
+        [..., S], act [..., A], fractions and weights [..., K] -> [E, ...].
+
+        The same number as ``sum(quantiles(...) * weights, -1)``. On a full set (`count`), it
+        is linear in the columns (the gaps): base * sum_k weights_k + sum_j c_j column_j
+        (:meth:`column_weights`), and a column depends on its own tau_j only. So only the
+        columns with c_j != 0 are needed: a CVaR_0.1 weights the cells below 0.1, which
+        under the bottom anchor need the first few of 32 columns. It evaluates the smallest
+        window of N/8, N/4, N/2 or N consecutive fractions that holds them all (a
+        `lax.switch` over the four static sizes; under a vmap over seeds, the window of
+        every lane's columns, `_loop_range`), instead of all N, when `window` is set: for
+        weights that need few columns (`risk.RiskMeasure.low_tail`). Dense weights would pay
+        for the switch and gain nothing (its differentiation keeps every branch's residuals,
+        zero where a branch is not taken: -2% on `mqn-cqr-paper`, docs/performance.md).
+        """
+        tau = fractions.tau
+        n = tau.shape[-1]
+        if not (window and WEIGHTED_SUM_WINDOW and fractions.full and self.batch_blocks == 1
+                and n >= 8):
+            return jnp.sum(self.quantiles(params, obs, act, fractions) * weights, axis=-1)
+        lead = jnp.broadcast_shapes(obs.shape[:-1], act.shape[:-1])
+        obs = jnp.broadcast_to(obs, lead + obs.shape[-1:])
+        act = jnp.broadcast_to(act, lead + act.shape[-1:])
+        c = jax.lax.stop_gradient(self.column_weights(tau, weights))  # [..., N]
+        first, last = _loop_range(c)
+        sizes = window_sizes(n)
+        branch = window_branch(sizes, first, last)
+        module = self.module
+
+        def columns(m, obs, act, tau):  # -> [..., K]: an MQN's gaps, an IQN's quantiles
+            trunk = m.QuantileTrunk_0
+            psi = trunk.state_action_features(obs, act)  # [..., H]
+            return m.column(trunk.mix(psi[..., None, :], trunk.fraction_features(tau)))
+
+        def window(size):
+            def read(params, obs, act, tau, c, first):
+                start = jnp.clip(first, 0, n - size)
+                tau_w = jax.lax.dynamic_slice_in_dim(tau, start, size, axis=-1)  # [..., size]
+                c_w = jax.lax.dynamic_slice_in_dim(c, start, size, axis=-1)
+                gaps = jax.vmap(lambda p: module.apply(p, obs, act, tau_w, method=columns))(
+                    params)  # [E, ..., size]
+                return jnp.sum(gaps * c_w, axis=-1)  # [E, ...]
+            return read
+
+        total = jax.lax.switch(branch, [window(size) for size in sizes], params, obs, act, tau,
+                               c, first)
+        if self.kind == "mqn":
+            base = jax.vmap(lambda p: module.apply(p, obs, act, method="base")[..., 0])(params)
+            total = total + base * jax.lax.stop_gradient(jnp.sum(weights, axis=-1))
+        return total
 
     def read_index(self, params, obs, act, tau, index):
         """Z at position `index` of the sorted set tau, for every ensemble member. -> [E, ...].
@@ -442,6 +505,17 @@ class Critic:
             reduce=reduce, blocks=blocks, hidden=self.hidden,
             by_rows=ColumnByRows(self.nonneg if self.kind == "mqn" else None)
             if COLUMN_BACKWARD == "row-stats" else None)
+
+
+def window_sizes(n: int) -> list[int]:
+    """The static window sizes of `Critic.weighted_sum` on a set of n: N/8, N/4, N/2, N."""
+    return sorted({-(-n // parts) for parts in (8, 4, 2, 1)})
+
+
+def window_branch(sizes, first, last):
+    """Index of the smallest of `sizes` that holds fractions first..last (the last size
+    when none is used)."""
+    return jnp.minimum(jnp.searchsorted(jnp.asarray(sizes), last - first + 1), len(sizes) - 1)
 
 
 def _column_range(weights):

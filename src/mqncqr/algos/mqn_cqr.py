@@ -407,19 +407,20 @@ def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pre
 
 
 def actor_risk_sum(config: MQNCQRConfig, critic: Critic, critic_params, obs, action,
-                   fractions: Fractions, weights):
+                   fractions: Fractions, weights, low_tail: bool = False):
     """sum over states of min_k rho(Z_k(s, a)) (the actor's objective, eq. 21), differentiable
     in the actions. obs [B, S], action [B, A], fractions and weights [B, K] (`risk_fractions`).
 
     With `critic_batch_blocks` > 1 its gradient in the actions is computed with it, one block
-    of states at a time (`blocks.block_sum`); the same numbers as the whole batch.
+    of states at a time (`blocks.block_sum`); the same numbers as the whole batch. `low_tail`
+    (`RiskMeasure.low_tail`): each block reads only the fractions the weights need.
     """
     batch, k = obs.shape[0], fractions.tau.shape[-1]
 
     def risk_sum(_, action, data, critic_params):  # b states -> their sum
         o, tau, widths, w = data
         values = risk_values(critic, critic_params, o, action,
-                             Fractions(tau, widths, fractions.full), w)  # [E, b]
+                             Fractions(tau, widths, fractions.full), w, low_tail)  # [E, b]
         return jnp.sum(jnp.min(values, axis=0)), ()
 
     data = (obs,) + tuple(jnp.broadcast_to(x, (batch, k))
@@ -534,7 +535,7 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
         action, logp = tanh_gaussian_sample(keys[7], *actor.apply(actor_params, batch.obs))
         with jax.named_scope("actor_risk"):
             value = actor_risk_sum(config, critic, critic_params, batch.obs, action, risk_at,
-                                   risk_weights) / batch_size  # mean_s min_k rho(Z_k(s, a))
+                                   risk_weights, risk.low_tail) / batch_size  # mean_s min_k rho
         return jnp.mean(alpha * logp) - value, (logp, value)
 
     (actor_loss, (logp, risk_value)), actor_grads = jax.value_and_grad(
