@@ -118,6 +118,9 @@ def _one_core_per_worker(monkeypatch):
     from mqncqr import train
 
     monkeypatch.setattr(train, "usable_cores", lambda: 1)
+    # and the host's L2 cache unknown: auto's steps as the algorithms give them, whatever
+    # CPU runs the suite (tests/test_batch_devices.py sets it where it matters)
+    monkeypatch.setattr(train, "l2_cache_bytes", lambda: None)
 
 
 HIDDEN, EMBED = 16, 8

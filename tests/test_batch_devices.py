@@ -25,6 +25,7 @@ from mqncqr.train import (
     auto_batch_devices,
     auto_split_devices,
     batch_mesh,
+    l2_cache_bytes,
     make_train_chunk,
     replicated,
 )
@@ -156,6 +157,36 @@ def test_auto_splits_the_algorithms_that_gain_from_their_size_on(monkeypatch):
     monkeypatch.setattr(train_module, "usable_cores", lambda: 1)
     assert auto_split_devices(at((0.0, 2)), config, *dims) == 1
     assert auto_batch_devices(at((0.0, 2)), config, *dims) == 1
+
+
+def test_a_cpu_with_a_small_l2_cache_splits_across_two_devices_at_most(monkeypatch, tmp_path):
+    """sysfs's L2 size is read from the level-2 unified cache of the first CPU; below 2 MiB
+    per core auto takes at most 2 devices (measured on a 512 KiB EPYC), from 2 MiB or where
+    the size is unknown the algorithm's steps as they are."""
+    for name, level, kind, size in (("index0", "1", "Data", "32K"),
+                                    ("index1", "1", "Instruction", "32K"),
+                                    ("index2", "2", "Unified", "512K"),
+                                    ("index3", "3", "Unified", "32768K")):
+        (tmp_path / name).mkdir()
+        for field, value in (("level", level), ("type", kind), ("size", size)):
+            (tmp_path / name / field).write_text(value + "\n")
+    assert l2_cache_bytes(str(tmp_path)) == 512 * 2**10  # the function (conftest patches it)
+    assert l2_cache_bytes(str(tmp_path / "missing")) is None
+    assert train_module._cache_size_bytes("2M") == 2 * 2**20
+    assert train_module._cache_size_bytes("?") is None
+    mqn = dataclasses.replace(get_algorithm("mqn-cqr"), split_batch=((1.0, 2), (1.0, 4),
+                                                                     (20.0, 8)))
+    for l2, steps in ((512 * 2**10, ((1.0, 2),)), (2 * 2**20, mqn.split_batch),
+                      (None, mqn.split_batch)):
+        monkeypatch.setattr(train_module, "l2_cache_bytes", lambda l2=l2: l2)
+        assert train_module.split_steps(mqn) == steps
+    monkeypatch.setattr(train_module, "usable_cores", lambda: 2)
+    config = dataclasses.replace(get_task("two-paths").configure(mqn.default_config()), **TINY)
+    at = dataclasses.replace(mqn, split_batch=((0.0, 2), (0.0, 4), (0.0, 8)))
+    monkeypatch.setattr(train_module, "l2_cache_bytes", lambda: 512 * 2**10)
+    assert auto_split_devices(at, config, 2, 1) == 2
+    monkeypatch.setattr(train_module, "l2_cache_bytes", lambda: 2 * 2**20)
+    assert auto_split_devices(at, config, 2, 1) == 8
 
 
 def test_auto_split_devices_leaves_jax_unstarted():

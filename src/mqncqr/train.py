@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import functools
+import glob
 import hashlib
 import json
 import os
@@ -122,6 +123,50 @@ def usable_cores() -> int:
 
 _GFLOP_CACHE: dict = {}
 
+# The 4- and 8-device steps of the algorithms' `split_batch` were measured on an Intel Xeon
+# with 2 MiB of L2 cache per core. On an AMD EPYC with 512 KiB per core (session 20,
+# `scripts/devices_ab.py`, each device count in its own process), 2 devices beat 4 and 8
+# on the `paper` update (5.18 against 4.82 and 4.52 updates/s) and on the two-paths task's,
+# so a CPU with less L2 per core than LARGE_L2_BYTES splits across at most
+# SMALL_L2_MOST_DEVICES (docs/performance.md, "The default: `--batch-devices auto`")
+LARGE_L2_BYTES = 2 * 2**20
+SMALL_L2_MOST_DEVICES = 2
+
+
+def _cache_size_bytes(text: str) -> int | None:
+    """sysfs's cache size ('512K', '2048K', '2M') in bytes; None if unreadable."""
+    text = text.strip().upper()
+    scale = {"K": 2**10, "M": 2**20, "G": 2**30}.get(text[-1:], 1)
+    digits = text[:-1] if text[-1:] in "KMG" else text
+    return int(digits) * scale if digits.isdigit() else None
+
+
+def l2_cache_bytes(cache_dir: str = "/sys/devices/system/cpu/cpu0/cache") -> int | None:
+    """Bytes of the L2 cache of the first CPU (Linux sysfs); None where it is not known."""
+    for index in sorted(glob.glob(os.path.join(cache_dir, "index*"))):
+        try:
+            with open(os.path.join(index, "level")) as f:
+                level = f.read().strip()
+            with open(os.path.join(index, "type")) as f:
+                kind = f.read().strip()
+            with open(os.path.join(index, "size")) as f:
+                size = _cache_size_bytes(f.read())
+        except OSError:
+            continue
+        if level == "2" and kind in ("Unified", "Data"):
+            return size
+    return None
+
+
+def split_steps(algo: Algorithm) -> tuple:
+    """The (GFLOP, devices) steps `--batch-devices auto` takes on this CPU: the algorithm's
+    own, capped at SMALL_L2_MOST_DEVICES devices where the L2 cache per core is known to be
+    smaller than LARGE_L2_BYTES (where those steps were measured)."""
+    l2 = l2_cache_bytes()
+    if l2 is None or l2 >= LARGE_L2_BYTES:
+        return tuple(algo.split_batch)
+    return tuple(step for step in algo.split_batch if step[1] <= SMALL_L2_MOST_DEVICES)
+
 
 def auto_split_devices(algo: Algorithm, config, obs_dim: int, act_dim: int) -> int:
     """The CPU devices `--batch-devices auto` splits `algo`'s minibatch across on this machine:
@@ -130,10 +175,11 @@ def auto_split_devices(algo: Algorithm, config, obs_dim: int, act_dim: int) -> i
     the batch divides, with 2 or more usable cores; else 1. It does not start JAX's backend,
     so the CLI asks JAX for exactly that many CPU devices (extra devices slow a program that
     runs on one: 4 slowed mqn-cqr-paper's by 8%, 8 SAC's by 37%, docs/performance.md)."""
-    if not algo.split_batch or usable_cores() < 2:
+    steps = split_steps(algo)
+    if not steps or usable_cores() < 2:
         return 1
     size = update_gflop(algo, config, obs_dim, act_dim)
-    return max([1] + [count for gflop, count in algo.split_batch
+    return max([1] + [count for gflop, count in steps
                       if size >= gflop and config.batch_size % count == 0])
 
 
@@ -168,7 +214,7 @@ def auto_batch_devices(algo: Algorithm, config, obs_dim: int, act_dim: int) -> i
         return 1
     wanted = auto_split_devices(algo, config, obs_dim, act_dim)
     have = len(jax.devices())
-    return max([1] + [count for _, count in algo.split_batch if count <= min(wanted, have)
+    return max([1] + [count for _, count in split_steps(algo) if count <= min(wanted, have)
                       and config.batch_size % count == 0])
 
 
