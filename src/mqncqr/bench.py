@@ -115,7 +115,7 @@ CASES = {
 # for these on a CPU with 2 or more cores), whose programs run side by side on the cores (one
 # device uses them all)
 for _name in ("mqn-cqr-cql", "mqn-cqr-cql-fast", "mqn-cqr-paper", "mqn-cqr-paper-5seeds",
-              "mqn-cqr-paper-cvar", "mqn-cqr-two-paths"):
+              "mqn-cqr-paper-cvar", "mqn-cqr-two-paths", "mqn-cqr-pointmass"):
     for _devices in (2, 4, 8):
         CASES[f"{_name}-{_devices}dev"] = dataclasses.replace(CASES[_name],
                                                               batch_devices=_devices)
