@@ -404,6 +404,8 @@ class Critic:
         weights that need few columns (`risk.RiskMeasure.low_tail`). Dense weights would pay
         for the switch and gain nothing (its differentiation keeps every branch's residuals,
         zero where a branch is not taken: -2% on `mqn-cqr-paper`, docs/performance.md).
+        Differentiable in the parameters and the inputs; through the window, the fractions
+        and weights carry no gradient (a risk's are drawn for the update, not learned).
         """
         tau = fractions.tau
         n = tau.shape[-1]
@@ -513,8 +515,8 @@ def window_sizes(n: int) -> list[int]:
 
 
 def window_branch(sizes, first, last):
-    """Index of the smallest of `sizes` that holds fractions first..last (the last size
-    when none is used)."""
+    """Index of the smallest of `sizes` that holds fractions first..last (the smallest when
+    none is used: last = first - 1)."""
     return jnp.minimum(jnp.searchsorted(jnp.asarray(sizes), last - first + 1), len(sizes) - 1)
 
 
