@@ -711,10 +711,13 @@ def _weighted_sums(kind, params, obs, act, tau, weights):
     whole = lambda p, a: jnp.sum(critic.quantiles(p, obs, a, fractions) * weights, -1)  # noqa: E731
     window = lambda p, a: critic.weighted_sum(p, obs, a, fractions, weights,  # noqa: E731
                                               window=True)
+    # a linear loss with a different cotangent per value: a nonlinear one (a sine of values
+    # near 50 under `width`) would turn the two float32 roundings of the value into
+    # gradient differences of 1e-5 x the gradient's size
+    coef = jnp.arange(1.0, 1.0 + 2 * obs.shape[0]).reshape(2, -1) / obs.shape[0]  # [E, B]
     out = []
     for read in (whole, window):
-        loss = lambda p, a, read=read: (  # noqa: E731
-            jnp.sum(jnp.sin(read(p, a)) * jnp.arange(1.0, 3.0)[:, None]), read(p, a))
+        loss = lambda p, a, read=read: (jnp.sum(read(p, a) * coef), read(p, a))  # noqa: E731
         (_, v), grads = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(params, act)
         out.append((v, grads))
     return out
@@ -783,8 +786,9 @@ def test_weighted_sum_under_a_vmap_equals_each_lane_alone(mqn_params):
         weights[lane, :, :cells] = 1.0 / cells
 
     def lane(o, a, t, w):
-        f = lambda a: jnp.sum(jnp.sin(critic.weighted_sum(  # noqa: E731
-            mqn_params, o, a, Fractions(t, jnp.ones_like(t), True), w, window=True)))
+        f = lambda a: jnp.sum(critic.weighted_sum(  # noqa: E731
+            mqn_params, o, a, Fractions(t, jnp.ones_like(t), True), w, window=True)
+            * jnp.arange(1.0, 1.0 + o.shape[0]))
         return jax.value_and_grad(f)(a)
 
     together = jax.jit(jax.vmap(lane))(obs, act, tau, weights)
