@@ -402,7 +402,7 @@ def test_actor_risk_sum_in_blocks_equals_estimate_risk(overrides, monkeypatch):
             config.critic_net, risk, key, BATCH, config.n_risk_quantiles,
             config.fraction_scheme, config.released_cvar_clip)
         return mqn_cqr.actor_risk_sum(config, config.critic_net, state.critic_params, obs,
-                                      action, fractions, weights, risk.low_tail)
+                                      action, fractions, weights)
 
     def run(fn, config):
         return jax.jit(jax.value_and_grad(lambda a: jnp.sin(fn(config, a))))(action)

@@ -111,9 +111,10 @@ CASES = {
     "mqn-cqr-pointmass": Case("mqn-cqr", task="pointmass", scan_steps=250),
     "mqn-cqr-two-paths": Case("mqn-cqr", task="two-paths", scan_steps=250),
 }
-# the same split across 2, 4 and 8 CPU devices (`--batch-devices`; 8 is what `auto` takes
-# for these on a CPU with 2 or more cores), whose programs run side by side on the cores (one
-# device uses them all)
+# the same split across 2, 4 and 8 CPU devices (`--batch-devices`; `auto` takes 8 for the
+# hopper-sized ones on a CPU with 2 or more cores and 2 MiB of L2 per core, 2 on a smaller L2:
+# `train.split_steps`), whose programs run side by side on the cores (one device uses them
+# all)
 for _name in ("mqn-cqr-cql", "mqn-cqr-cql-fast", "mqn-cqr-paper", "mqn-cqr-paper-5seeds",
               "mqn-cqr-paper-cvar", "mqn-cqr-two-paths", "mqn-cqr-pointmass"):
     for _devices in (2, 4, 8):

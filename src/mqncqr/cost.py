@@ -74,8 +74,7 @@ def window_flops(config, batch_devices: int = 1, draws: int = 512) -> float:
     from mqncqr.risk import RiskMeasure, risk_fractions
 
     risk = RiskMeasure.parse(getattr(config, "risk", "neutral"))
-    if not (hasattr(config, "n_risk_quantiles") and risk.low_tail
-            and networks.WEIGHTED_SUM_WINDOW and config.n_risk_quantiles >= 8):
+    if not (hasattr(config, "n_risk_quantiles") and risk.low_tail):
         return 0.0
     critic, batch, k = config.critic_net, config.batch_size, config.n_risk_quantiles
     blocks = networks.block_count(batch, k, config.critic_batch_blocks, width=config.hidden)
@@ -83,7 +82,7 @@ def window_flops(config, batch_devices: int = 1, draws: int = 512) -> float:
     group = batch // (blocks * split)
     fractions, weights = risk_fractions(critic, risk, jax.random.PRNGKey(0), draws * group, k,
                                         config.fraction_scheme, config.released_cvar_clip)
-    if not fractions.full:
+    if not critic.reads_window(fractions, risk.low_tail):
         return 0.0
     c = critic.column_weights(fractions.tau, weights).reshape(draws, group, k)
     first, last = jax.vmap(networks._column_range)(c)  # [draws] each

@@ -389,6 +389,12 @@ class Critic:
         primal = jnp.zeros(jnp.broadcast_shapes(tau.shape, weights.shape), tau.dtype)
         return jax.vjp(offsets, primal)[1](jnp.broadcast_to(weights, primal.shape))[0]
 
+    def reads_window(self, fractions: Fractions, window: bool) -> bool:
+        """Whether :meth:`weighted_sum` with `window` reads these fractions through a window
+        (a full set of at least 8, read unblocked) rather than whole."""
+        return (window and WEIGHTED_SUM_WINDOW and fractions.full and self.batch_blocks == 1
+                and fractions.tau.shape[-1] >= 8)
+
     def weighted_sum(self, params, obs, act, fractions: Fractions, weights, window: bool = False):
         """sum_k weights_k Z(s, a, tau_k) for every ensemble member (a risk value). obs
         [..., S], act [..., A], fractions and weights [..., K] -> [E, ...].
@@ -409,8 +415,7 @@ class Critic:
         """
         tau = fractions.tau
         n = tau.shape[-1]
-        if not (window and WEIGHTED_SUM_WINDOW and fractions.full and self.batch_blocks == 1
-                and n >= 8):
+        if not self.reads_window(fractions, window):
             return jnp.sum(self.quantiles(params, obs, act, fractions) * weights, axis=-1)
         lead = jnp.broadcast_shapes(obs.shape[:-1], act.shape[:-1])
         obs = jnp.broadcast_to(obs, lead + obs.shape[-1:])

@@ -41,7 +41,8 @@ class Algorithm:
 # sizes; 2 -> 4: -10% at 0.42, +22-38% from 1.55 on; 4 -> 8: -13% and -7% at 1.55 and 2.2,
 # +4% at 6.6, +5-15% from 22.8 on. CQL -1% at 13.5, O-RAAC -3% at 4.6, SAC -25% and BC -34%
 # on 2 devices: not split. The sizes are matmul GFLOP by `cost.update_matmul_flops` (90-99%
-# of XLA's count on these updates)
+# of XLA's count on these updates). Those runs were on an Intel Xeon with 2 MiB of L2 per
+# core; `train.split_steps` caps the steps at 2 devices on smaller L2s (session 20's EPYC)
 SPLIT_MQN_CQR = ((1.0, 2), (1.0, 4), (20.0, 8))
 
 # XLA's CPU backend hands dots and reductions, with the elementwise ops around them, to

@@ -407,15 +407,17 @@ def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pre
 
 
 def actor_risk_sum(config: MQNCQRConfig, critic: Critic, critic_params, obs, action,
-                   fractions: Fractions, weights, low_tail: bool = False):
+                   fractions: Fractions, weights):
     """sum over states of min_k rho(Z_k(s, a)) (the actor's objective, eq. 21), differentiable
     in the actions. obs [B, S], action [B, A], fractions and weights [B, K] (`risk_fractions`).
 
     With `critic_batch_blocks` > 1 its gradient in the actions is computed with it, one block
-    of states at a time (`blocks.block_sum`); the same numbers as the whole batch. `low_tail`
-    (`RiskMeasure.low_tail`): each block reads only the fractions the weights need.
+    of states at a time (`blocks.block_sum`); the same numbers as the whole batch. For a
+    low-tail risk (`RiskMeasure.low_tail`) each block reads only the fractions its weights
+    need (`networks.Critic.weighted_sum`).
     """
     batch, k = obs.shape[0], fractions.tau.shape[-1]
+    low_tail = RiskMeasure.parse(config.risk).low_tail
 
     def risk_sum(_, action, data, critic_params):  # b states -> their sum
         o, tau, widths, w = data
@@ -535,7 +537,7 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
         action, logp = tanh_gaussian_sample(keys[7], *actor.apply(actor_params, batch.obs))
         with jax.named_scope("actor_risk"):
             value = actor_risk_sum(config, critic, critic_params, batch.obs, action, risk_at,
-                                   risk_weights, risk.low_tail) / batch_size  # mean_s min_k rho
+                                   risk_weights) / batch_size  # mean_s min_k rho(Z_k(s, a))
         return jnp.mean(alpha * logp) - value, (logp, value)
 
     (actor_loss, (logp, risk_value)), actor_grads = jax.value_and_grad(
