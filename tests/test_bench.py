@@ -150,6 +150,54 @@ def test_window_flops_charge_what_xla_counts_per_fraction_of_the_actor_s_pass():
     assert 8 * per_fraction <= analysis["flops"] <= 1.3 * 8 * per_fraction
 
 
+def test_penalty_window_flops_follow_the_uniform_index():
+    """The `paper` penalty's window under the bottom anchor: index k, uniform on 0..N-1, needs
+    the first k + 1 fractions, rounded up to a multiple of N/8; the estimate must match that
+    mean (18 of 32), and charge nothing where the window is not used. Under the median anchor
+    the window is at most the set and at least N/8 of it."""
+    from mqncqr.algos import mqn_cqr
+
+    n = 32
+    config = mqn_cqr.MQNCQRConfig(**dict(bench.RELEASED_MQN), penalty="paper", n_quantiles=n)
+    mean_size = np.mean([-(-(k + 1) // 4) * 4 for k in range(n)])
+    assert mean_size == 18.0
+    per_fraction = 3 * 2 * 2 * 256 * (256**2 + 256)
+    assert cost.penalty_window_fraction_flops(config) == per_fraction
+    estimate = cost.penalty_window_flops(config, draws=4096)
+    assert estimate == pytest.approx(per_fraction * (mean_size - n), rel=0.03)
+    for off in (dict(penalty_window=False), dict(penalty="cql"), dict(penalty_in_prediction=False),
+                dict(gap_weight="width")):
+        assert cost.penalty_window_flops(dataclasses.replace(config, **off)) == 0.0
+    median = cost.penalty_window_flops(dataclasses.replace(config, anchor="median"), draws=256)
+    assert per_fraction * (4 - n) <= median < 0
+
+
+def test_penalty_window_flops_charge_what_xla_counts_per_fraction_of_the_window():
+    """Per fraction of the window, the penalty action's rows in the prediction's pass, with
+    their parameter gradients, cost what `penalty_window_flops` charges for each skipped
+    one: XLA's count of two window sizes, 8 fractions apart (width 512, where the matmuls
+    dominate)."""
+    from mqncqr.algos import mqn_cqr
+    from mqncqr.fractions import sample_fractions
+
+    config = mqn_cqr.MQNCQRConfig(**dict(bench.RELEASED_MQN), penalty="paper", hidden=512,
+                                  embed_dim=8, n_quantiles=16, batch_size=8)
+    critic = config.critic_net
+    params = critic.init(jax.random.PRNGKey(0), 3, 2)
+    obs, act, others = jnp.ones((8, 3)), jnp.zeros((8, 2)), jnp.zeros((8, 1, 2))
+    tau = sample_fractions("iqn", jax.random.PRNGKey(1), 8, 16).tau
+    c = critic.offset_weights(tau, 3)
+
+    def flops(size):
+        grad = jax.grad(lambda p: sum(jnp.sum(z) for z in critic.quantiles_and_read(
+            p, obs, act, others, tau, c, 0, size)))
+        analysis = jax.jit(grad).lower(params).cost_analysis()
+        return (analysis[0] if isinstance(analysis, list | tuple) else analysis)["flops"]
+
+    charged = cost.penalty_window_fraction_flops(config)
+    assert 8 * charged <= flops(16) - flops(8) <= 1.1 * 8 * charged
+
+
 def test_the_by_fraction_gaps_run_three_third_layer_passes_per_fraction():
     """XLA's count of the compiled by-fraction gaps, whose loop bodies it counts once: the
     forward loop's third-layer matmul and the backward loop's two (the forward's outputs are

@@ -86,6 +86,42 @@ def test_block_sum_under_a_vmap_equals_each_lane_alone():
             np.testing.assert_allclose(b[lane], a, rtol=1e-5, atol=1e-5)
 
 
+def _per_state_branch(params, x, data, scale, branch):
+    """_per_state with a static branch: the first branch + 1 of the K outputs."""
+    y = jnp.tanh(x @ params["w"][:, :branch + 1] + params["b"][:branch + 1])  # [b, branch + 1]
+    return scale * jnp.sum((y - data[:, :branch + 1]) ** 2), {"y_sum": jnp.sum(y)}
+
+
+@settings(max_examples=6, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), blocks=st.sampled_from([1, 3]))
+def test_block_sum_with_branches_equals_the_chosen_branch_alone(seed, blocks):
+    """With `branch` = (index, 4), the value, aux and gradients are those of the static
+    branch `index` alone, for every index (one compiled program), and under a vmap over
+    lanes that share the index, each lane's own; the blocked form runs the branches as one
+    `cond` inside its scan."""
+    params, x, d, scale = _problem(seed, 12)
+
+    def grad_of(fn):
+        return jax.value_and_grad(lambda p, x: jnp.sin(0.1 * fn(p, x)[0]), argnums=(0, 1))
+
+    chosen = jax.jit(lambda p, x, i: grad_of(lambda p, x: block_sum(
+        _per_state_branch, blocks, p, x, d, scale, (i, 4)))(p, x))
+    for index in range(4):
+        alone = jax.jit(grad_of(lambda p, x, i=index: _per_state_branch(p, x, d, scale, i)))(
+            params, x)
+        for a, b in zip(jax.tree.leaves(alone),
+                        jax.tree.leaves(chosen(params, x, jnp.asarray(index))), strict=True):
+            np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
+    lanes = jax.tree.map(lambda a: jnp.stack([a, 2 * a]), (params, x))
+    together = jax.jit(jax.vmap(chosen, in_axes=(0, 0, None)))(*lanes, jnp.asarray(2))
+    for lane in range(2):
+        alone = chosen(*jax.tree.map(lambda a, lane=lane: a[lane], lanes), jnp.asarray(2))
+        for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(together), strict=True):
+            np.testing.assert_allclose(b[lane], a, rtol=1e-5, atol=1e-5)
+    jaxpr = str(jax.make_jaxpr(chosen)(params, x, jnp.asarray(0)))
+    assert "cond[" in jaxpr and ("scan[" in jaxpr) == (blocks > 1)
+
+
 def test_data_shared_and_aux_carry_no_gradient_with_or_without_blocks():
     """Only params and inputs are differentiated, in one block as in several."""
     params, x, d, _ = _problem(7, 6)

@@ -557,17 +557,21 @@ def test_penalty_gaps_by_fraction_equal_the_whole_set(overrides, monkeypatch):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
 
 
-def test_paper_penalty_in_prediction_equals_the_penalty_alone(monkeypatch):
+@pytest.mark.parametrize("window, anchor", [(True, "bottom"), (True, "median"),
+                                           (False, "bottom")])
+def test_paper_penalty_in_prediction_equals_the_penalty_alone(monkeypatch, window, anchor):
     """`penalty_in_prediction` (the `paper` penalty's policy action read beside the dataset
-    action in the prediction's blocks) against the penalty read on its own (by fraction):
-    the same loss, gaps and critic gradient at indices across the set, and under a `vmap`
-    over two indices each lane equals itself alone. (The anchor does not change the shared
-    pass; the bottom one makes the loop's visited range depend on the index.)"""
+    action in the prediction's blocks, at the whole set or through the window its index
+    needs, `penalty_window`) against the penalty read on its own (by fraction): the same
+    loss, gaps and critic gradient at indices across the set, and under a `vmap` over two
+    indices each lane equals itself alone, the window's switch still one branch (a `cond`,
+    not a select of every branch). (The bottom anchor makes the window and the loop's
+    visited range grow with the index; the median one puts the window's start inside.)"""
     state = _initial_state("mqn")
     monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
     monkeypatch.setattr(networks, "BLOCK_MIN_ELEMENTS", 1)
-    overrides = dict(RELEASED, penalty="paper", n_quantiles=20,
-                     critic_batch_blocks=4)
+    overrides = dict(RELEASED, penalty="paper", n_quantiles=20, anchor=anchor,
+                     critic_batch_blocks=4, penalty_window=window)
     fused, alone = (_config(**overrides, penalty_in_prediction=flag) for flag in (True, False))
     assert mqn_cqr.penalty_in_prediction(fused) and not mqn_cqr.penalty_in_prediction(alone)
     obs, act, pred, targ, target = _prediction_problem(fused)
@@ -593,6 +597,8 @@ def test_paper_penalty_in_prediction_equals_the_penalty_alone(monkeypatch):
             jnp.asarray(0.0)))(state.critic_params))
         assert ("scan" in jaxpr) == blocked, config.critic_batch_blocks
     lanes = jax.jit(jax.vmap(loss_and_grad(fused), in_axes=(None, 0)))
+    lanes_jaxpr = str(jax.make_jaxpr(lanes)(state.critic_params, jnp.asarray([3, 19])))
+    assert ("cond[" in lanes_jaxpr) == window
     indices = (0, 3, 7, 8, 15, 16, 19)
     results = {}
     for index in indices:

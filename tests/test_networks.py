@@ -7,6 +7,7 @@ import itertools
 
 import flax.linen as nn
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -798,6 +799,92 @@ def test_weighted_sum_under_a_vmap_equals_each_lane_alone(mqn_params):
                         jax.tree.leaves(jax.tree.map(lambda x, i=i: x[i], together)),
                         strict=True):
             np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(a).max()))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 6))
+def _quantiles_and_reads(kind, params, obs, act, others, tau, size, index):
+    """(values, gradients in params and both actions) of a linear function of Z at tau of act
+    and Z[index] of each of `others`: from `quantiles` of all 1 + M actions, and from
+    `quantiles_and_read` through a window of `size`."""
+    critic = _critic(kind=kind[0], anchor=kind[1], gap_weight=kind[2], nonneg=kind[3])
+    c = critic.offset_weights(tau, index)
+    first, _ = networks.read_window(c, [size])
+
+    def whole(p, a, o):
+        actions = jnp.concatenate([a[:, None, :], o], axis=1)  # [B, 1 + M, A]
+        z = critic.quantiles(p, obs[:, None, :], actions, Fractions(
+            tau[:, None, :], jnp.ones_like(tau[:, None, :]), True))  # [E, B, 1 + M, N]
+        return z[:, :, 0], z[:, :, 1:, index]
+
+    window = lambda p, a, o: critic.quantiles_and_read(  # noqa: E731
+        p, obs, a, o, tau, c, first, size)
+    out = []
+    for read in (whole, window):
+        def loss(p, a, o, read=read):  # linear, a cotangent per value (see _weighted_sums)
+            z, r = read(p, a, o)
+            return jnp.sum(z * jnp.linspace(0.5, 2.0, z.size).reshape(z.shape)) + jnp.sum(
+                r * jnp.linspace(2.0, 3.0, r.size).reshape(r.shape)), (z, r)
+        (_, v), grads = jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True)(
+            params, act, others)
+        out.append((v, grads))
+    return out
+
+
+@pytest.mark.parametrize("kind", _KINDS)
+@settings(max_examples=4, deadline=None)
+@given(seed=SEEDS, data=st.data())
+def test_quantiles_and_read_equal_the_quantiles_of_every_action(mqn_params, iqn_params, kind,
+                                                               seed, data):
+    """Z at the whole set for one action and Z at an index for M others, the others' rows
+    evaluated through a window of the set: the same values and gradients (parameters and
+    both actions) as the whole set's quantiles of all 1 + M actions, for any index and any
+    window size of `read_window_sizes` that holds its non-zero column weights."""
+    n, m = 16, data.draw(st.integers(1, 2))
+    index = data.draw(st.integers(0, n - 1))
+    params = iqn_params if kind[0] == "iqn" else mqn_params
+    rng = np.random.default_rng(seed)
+    obs = rng.standard_normal((5, OBS)).astype(np.float32)
+    act = rng.uniform(-1, 1, (5, ACT)).astype(np.float32)
+    others = rng.uniform(-1, 1, (5, m, ACT)).astype(np.float32)
+    tau = np.sort(rng.uniform(0.01, 0.99, (5, n)), axis=-1).astype(np.float32)
+    critic = _critic(kind=kind[0], anchor=kind[1], gap_weight=kind[2], nonneg=kind[3])
+    first, last = networks._column_range(critic.offset_weights(tau, index))
+    size = data.draw(st.sampled_from([s for s in networks.read_window_sizes(n)
+                                      if s >= int(last) - int(first) + 1]))
+    ((z_ref, r_ref), g_ref), ((z, r), g) = _quantiles_and_reads(kind, params, obs, act, others,
+                                                                tau, size, index)
+    assert z.shape == (2, 5, n) and r.shape == (2, 5, m)
+    np.testing.assert_allclose(z, z_ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(r, r_ref, rtol=1e-5, atol=1e-5)
+    for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
+
+
+def _dot_rows(jaxpr) -> set:
+    """The row counts (second-to-last axis of the left operand) of every matmul in a jaxpr."""
+    rows = set()
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general":
+            rows.add(eqn.invars[0].aval.shape[-2] if eqn.invars[0].aval.ndim > 1 else 1)
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            rows |= _dot_rows(sub)
+    return rows
+
+
+@pytest.mark.parametrize("size", [2, 8, 16])
+def test_quantiles_and_read_evaluate_the_others_only_inside_their_window(mqn_params, size):
+    """The third layer's matmul runs on N + M x size rows per state (here 5 states, N = 16,
+    M = 2, as rows [5 (16 + 2 size), H]): the others' fractions past the window are never
+    evaluated."""
+    critic = _critic(anchor="bottom", gap_weight="count", nonneg="relu")
+    tau = jnp.sort(jax.random.uniform(jax.random.PRNGKey(0), (5, 16)), axis=-1)
+    c = critic.offset_weights(tau, 1)
+    jaxpr = jax.make_jaxpr(lambda p: critic.quantiles_and_read(
+        p, jnp.ones((5, OBS)), jnp.zeros((5, ACT)), jnp.zeros((5, 2, ACT)), tau, c, 0, size))(
+        mqn_params)
+    rows = _dot_rows(jaxpr.jaxpr)
+    assert 5 * (16 + 2 * size) in rows
+    assert not any(r > 5 * (16 + 2 * size) for r in rows)
 
 
 @settings(max_examples=10, deadline=None)

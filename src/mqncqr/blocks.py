@@ -83,7 +83,7 @@ def _sum_blocks(tree):
     return jax.tree.map(lambda x: jnp.sum(x, axis=0), tree)
 
 
-def block_sum(fn, blocks: int, params, inputs, data, shared=()):
+def block_sum(fn, blocks: int, params, inputs, data, shared=(), branch=None):
     """sum over blocks of fn(params, inputs_b, data_b, shared) = (value, aux), and its gradient.
 
     fn(params, inputs of b states, data of those states, shared) -> (a scalar value that adds
@@ -98,19 +98,35 @@ def block_sum(fn, blocks: int, params, inputs, data, shared=()):
     With `blocks` > 1 and under reverse-mode differentiation (grad, vjp; not jvp), the value's
     gradient is computed with it, block after block (a `lax.scan`): parameter gradients are
     summed, input gradients are stacked back to [B, ...]. With 1 block it is fn itself.
+
+    branch: None, or (index, count): fn takes a static keyword `branch` in range(count) (a
+    choice of static shapes, such as a window's size), and every block runs branch `index`
+    (an int32 scalar). With blocks, each block's value and gradient are computed together
+    inside one `lax.switch`, the switch outside the differentiation: differentiating through
+    a switch would keep every branch's residuals, zeros where a branch is not taken. The
+    index should not be batched under a vmap (over seeds), where a switch on a batched index
+    runs every branch (`networks.union_range` gives the lanes' union).
     """
     data, shared = jax.lax.stop_gradient((data, shared))
+    fns = ((fn,) if branch is None else
+           tuple(functools.partial(fn, branch=i) for i in range(branch[1])))
+    index = jnp.asarray(0 if branch is None else branch[0], jnp.int32)
     if blocks == 1:
-        value, aux = fn(params, inputs, data, shared)
+        value, aux = _switch(fns, index, params, inputs, data, shared)
         return value, jax.lax.stop_gradient(aux)
-    return _block_sum(fn, blocks, params, inputs, data, shared)
+    return _block_sum(fns, blocks, params, inputs, data, (shared, index))
+
+
+def _switch(fns, index, *args):
+    """fns[index](*args): the one function itself, or a `lax.switch` over several."""
+    return fns[0](*args) if len(fns) == 1 else jax.lax.switch(index, fns, *args)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def _block_sum(fn, blocks, params, inputs, data, shared):
+def _block_sum(fns, blocks, params, inputs, data, shared):
     def local(replicated, batched):
-        params, shared = replicated
-        value, aux = jax.lax.map(lambda xs: fn(params, xs[0], xs[1], shared),
+        params, (shared, index) = replicated
+        value, aux = jax.lax.map(lambda xs: _switch(fns, index, params, xs[0], xs[1], shared),
                                  split_blocks(blocks, batched))
         return (jnp.sum(value), _sum_blocks(aux)), ()
 
@@ -118,22 +134,23 @@ def _block_sum(fn, blocks, params, inputs, data, shared):
     return value, jax.lax.stop_gradient(aux)
 
 
-def _block_sum_fwd(fn, blocks, params, inputs, data, shared):
-    value_and_grad = jax.value_and_grad(fn, argnums=(0, 1), has_aux=True)
+def _block_sum_fwd(fns, blocks, params, inputs, data, shared):
+    value_and_grads = tuple(jax.value_and_grad(fn, argnums=(0, 1), has_aux=True) for fn in fns)
 
     def local(replicated, batched):
-        params, shared = replicated
+        params, (shared, index) = replicated
 
         def block(carry, xs):
             value, aux, d_params = carry
-            (v, a), (g_params, g_inputs) = value_and_grad(params, xs[0], xs[1], shared)
+            (v, a), (g_params, g_inputs) = _switch(value_and_grads, index, params, xs[0],
+                                                   xs[1], shared)
             carry = (value + v, jax.tree.map(jnp.add, aux, a),
                      jax.tree.map(jnp.add, d_params, g_params))
             return carry, g_inputs
 
         xs = split_blocks(blocks, batched)
         first = jax.tree.map(lambda x: x[0], xs)
-        value_aux = jax.eval_shape(lambda p, x: fn(p, x[0], x[1], shared), params, first)
+        value_aux = jax.eval_shape(lambda p, x: fns[0](p, x[0], x[1], shared), params, first)
         zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), value_aux) + (
             jax.tree.map(jnp.zeros_like, params),)
         summed, d_inputs = jax.lax.scan(block, zeros, xs)
@@ -144,8 +161,8 @@ def _block_sum_fwd(fn, blocks, params, inputs, data, shared):
     return (value, jax.lax.stop_gradient(aux)), (d_params, d_inputs)
 
 
-def _block_sum_bwd(fn, blocks, grads, cotangents):
-    del fn, blocks
+def _block_sum_bwd(fns, blocks, grads, cotangents):
+    del fns, blocks
     d_value = cotangents[0]  # aux carries no gradient
     d_params, d_inputs = jax.tree.map(lambda g: g * d_value, grads)
     return d_params, d_inputs, None, None

@@ -10,7 +10,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from mqncqr.algos.mqn_cqr import penalty_in_prediction
+from mqncqr.algos.mqn_cqr import penalty_in_prediction, reads_penalty_window
 from mqncqr.data.dataset import Batch
 
 
@@ -93,6 +93,40 @@ def window_flops(config, batch_devices: int = 1, draws: int = 512) -> float:
     return per_fraction * (mean_size - k)
 
 
+def penalty_window_flops(config, draws: int = 256) -> float:
+    """Expected FLOP the `paper` penalty's window skips (<= 0; `penalty_window`: a switch over
+    window sizes, which XLA's cost analysis counts at its largest branch, the whole set).
+    The window's mean size is estimated from `draws` updates' fractions and indices, drawn
+    as the update draws them (the same functions); each skipped fraction is charged
+    `penalty_window_fraction_flops` (phi(tau) is computed for the whole set either way)."""
+    from mqncqr import networks
+    from mqncqr.algos.mqn_cqr import penalty_fraction
+    from mqncqr.fractions import sample_fractions
+
+    if not (hasattr(config, "penalty_window") and reads_penalty_window(config)):
+        return 0.0
+    critic, batch, n = config.critic_net, config.batch_size, config.n_quantiles
+    sizes = networks.read_window_sizes(n)
+
+    def size(key):  # one update's window
+        pred = sample_fractions(config.fraction_scheme, key, batch, n)
+        _, index = penalty_fraction(config, jax.random.fold_in(key, 1), pred, (batch, 1))
+        c = critic.offset_weights(jnp.broadcast_to(pred.tau, (batch, n)), index)
+        return jnp.asarray(sizes)[networks.read_window(c, sizes)[1]]
+
+    # lax.map, not vmap: under a vmap the window would be the union of the draws'
+    mean_size = float(jnp.mean(jax.jit(lambda keys: jax.lax.map(size, keys))(
+        jax.random.split(jax.random.PRNGKey(0), draws))))
+    return penalty_window_fraction_flops(config) * (mean_size - n)
+
+
+def penalty_window_fraction_flops(config) -> float:
+    """FLOP of one fraction of the `paper` penalty's window: the third-layer matmul over the
+    penalty's actions, both critics, its input and weight gradients, and the H -> 1 output
+    layer's three."""
+    return 3 * penalty_column_flops(config) * (1 + 1 / config.hidden)
+
+
 def expected_update_flops(algo, config, state, batch, batch_devices: int = 1
                           ) -> tuple[float | None, float | None]:
     """(FLOP of the full-set program, FLOP one update runs on average) of one unvmapped
@@ -103,12 +137,14 @@ def expected_update_flops(algo, config, state, batch, batch_devices: int = 1
     recomputation is not counted; the by-fraction loop's difference is added); so are the
     critic's blocks of the batch, counted as the whole batch at once: the same work, since
     each block's gradient is computed with its value, nothing recomputed. The actor's
-    low-tail window is counted at its expected size (`window_flops`)."""
+    low-tail window and the `paper` penalty's are counted at their expected sizes
+    (`window_flops`, `penalty_window_flops`)."""
     full_set = update_flops(algo, _full_set_config(config), state, batch, jax.random.PRNGKey(0))
     loop = by_fraction_flops(config)
     if full_set is None or loop is None:
         return full_set, None
-    return full_set, full_set + loop + window_flops(config, batch_devices)
+    return full_set, (full_set + loop + window_flops(config, batch_devices)
+                      + penalty_window_flops(config))
 
 
 def matmul_flops(jaxpr) -> float:

@@ -474,6 +474,50 @@ class Critic:
         return jax.vmap(one)(params)
 
 
+    def quantiles_and_read(self, params, obs, act, others, tau, c, first, size: int):
+        """Z at a full sorted set for one action, and beside it Z at one position of the same
+        set for M other actions, read through a window of `size` fractions, in one pass.
+
+        obs [..., S], act [..., A], others [..., M, A], tau [..., N] sorted, c [..., N]
+        (`column_weights` of the position: under the bottom anchor non-zero at j <= index),
+        first: an int scalar at or below the first non-zero c of every input. Returns
+        (quantiles [E, ..., N], reads [E, ..., M]): the same numbers as ``quantiles`` of the
+        1 + M actions at tau, the others' read at the position, when every non-zero c lies in
+        the window start..start + size - 1, start = min(first, N - size). The other
+        actions' rows are evaluated at the window's fractions only, beside the N rows of
+        `act` in one [..., N + M size, H] pass, the fraction features phi(tau) computed once
+        for all 1 + M actions (the `paper` penalty's policy action in the prediction's pass:
+        its index needs 1 to N of the N fractions, docs/performance.md).
+        """
+        n = tau.shape[-1]
+        m = others.shape[-2]
+        start = jnp.clip(first, 0, n - size)
+        c_w = jax.lax.stop_gradient(jax.lax.dynamic_slice_in_dim(c, start, size, axis=-1))
+        gap_args = (self.anchor, self.gap_weight, self.gap_scale)
+
+        def evaluate(mod, obs, act, others, tau):
+            trunk = mod.QuantileTrunk_0
+            actions = jnp.concatenate([act[..., None, :], others], axis=-2)  # [..., 1 + M, A]
+            obs = jnp.broadcast_to(obs[..., None, :], actions.shape[:-1] + obs.shape[-1:])
+            psi = trunk.state_action_features(obs, actions)  # [..., 1 + M, H]
+            phi = trunk.fraction_features(tau)  # [..., N, H]
+            phi_w = jax.lax.dynamic_slice_in_dim(phi, start, size, axis=-2)  # [..., size, H]
+            rows = psi[..., 1:, None, :] * phi_w[..., None, :, :]  # [..., M, size, H]
+            rows = jnp.concatenate([psi[..., 0, None, :] * phi,
+                                    rows.reshape(rows.shape[:-3] + (m * size, -1))],
+                                   axis=-2)  # [..., N + M size, H]
+            columns = mod.column(trunk.Dense_2(rows))  # [..., N + M size]
+            read = columns[..., n:].reshape(columns.shape[:-1] + (m, size))  # [..., M, size]
+            if self.kind == "iqn":
+                return columns[..., :n], jnp.sum(read * c_w[..., None, :], axis=-1)
+            base = mod.base(obs, actions)[..., 0]  # [..., 1 + M]
+            quantiles = base[..., :1] + mqn_offsets(columns[..., :n], tau, *gap_args)
+            return quantiles, base[..., 1:] + jnp.sum(read * c_w[..., None, :], axis=-1)
+
+        module = self.module
+        return jax.vmap(lambda p: module.apply(p, obs, act, others, tau, method=evaluate))(
+            params)
+
     def read_index_reduced(self, params, obs, act, tau, index, reduce, data, blocks: int):
         """sum over the batch of reduce(Z[..., index] of each state's M actions), per member.
 
@@ -519,10 +563,27 @@ def window_sizes(n: int) -> list[int]:
     return sorted({-(-n // parts) for parts in (8, 4, 2, 1)})
 
 
+def read_window_sizes(n: int) -> list[int]:
+    """The static window sizes of `Critic.quantiles_and_read` on a set of n: multiples of
+    N/8 (a read at index k of the bottom anchor's set needs k + 1 fractions: 18 of 32 on
+    average for a uniform index, against 21.5 with `window_sizes`)."""
+    step = -(-n // 8)
+    return sorted({min(n, step * i) for i in range(1, 9)})
+
+
+def read_window(c, sizes):
+    """(first fraction, index into `sizes` of the smallest window) that holds every non-zero
+    column weight of c [..., N], over all inputs; under a vmap (over seeds), of every lane
+    (unbatched, so that a `lax.switch` on it stays one branch)."""
+    first, last = _loop_range(c)
+    return first, window_branch(sizes, first, last)
+
+
 def window_branch(sizes, first, last):
     """Index of the smallest of `sizes` that holds fractions first..last (the smallest when
-    none is used: last = first - 1)."""
-    return jnp.minimum(jnp.searchsorted(jnp.asarray(sizes), last - first + 1), len(sizes) - 1)
+    none is used: last = first - 1); first and last may be arrays of the same shape."""
+    needed = jnp.asarray(last - first + 1)[..., None]  # sizes below it counted: no scan
+    return jnp.minimum(jnp.sum(jnp.asarray(sizes) < needed, axis=-1), len(sizes) - 1)
 
 
 def _column_range(weights):

@@ -41,6 +41,8 @@ from mqncqr.networks import (
     Critic,
     TanhGaussianActor,
     block_count,
+    read_window,
+    read_window_sizes,
     tanh_gaussian_sample,
 )
 from mqncqr.risk import RiskMeasure, risk_fractions, risk_values
@@ -135,6 +137,12 @@ class MQNCQRConfig:
     computed block by block with the prediction's; off: the penalty on its own
     (`penalty_by_fraction`). The same gaps and gradients; on (the default) +11-12% on
     mqn-cqr-paper and +29-39% on 5 vmapped seeds of it here (docs/performance.md)."""
+    penalty_window: bool = True
+    """With `penalty_in_prediction`: evaluate the policy action only at the smallest window of
+    the set's fractions (a multiple of N/8) that its index needs, j <= index under the bottom
+    anchor (`networks.Critic.quantiles_and_read`, a `lax.switch` over the window sizes around
+    each block's value and gradient), instead of all N: the same gaps and gradients, 50
+    instead of 64 rows per state on average at N = 32 (docs/performance.md)."""
     penalty_batch_blocks: int = 8
     """Most blocks of the batch for `penalty_by_fraction` (see `networks.block_count`): small
     blocks keep one fraction's activations in cache."""
@@ -339,6 +347,12 @@ def penalty_in_prediction(config: MQNCQRConfig) -> bool:
             and config.critic == "mqn" and config.gap_weight == "count")
 
 
+def reads_penalty_window(config: MQNCQRConfig) -> bool:
+    """Whether `prediction_terms` reads the penalty's actions through a window of the set
+    (the field `penalty_window`, with `penalty_in_prediction`, on a set of at least 8)."""
+    return penalty_in_prediction(config) and config.penalty_window and config.n_quantiles >= 8
+
+
 def gap_weight_in_loss(config: MQNCQRConfig, log_alpha_prime):
     """d(critic loss) / d(gap_k) of the `cql` penalty, the same for every k: its conservative
     term is linear in the gaps (w alpha' with the Lagrange multiplier, w without it). Taken
@@ -378,12 +392,25 @@ def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pre
     most = config.critic_batch_blocks * (1 + m) if config.critic_batch_blocks > 1 else 1
     blocks = block_count(batch, n * (1 + m), most, width=config.hidden)
 
-    def terms(params, _, data, shared):  # b states -> their share of the sums
-        o, a, tau, widths, y, y_weights, a_ood = data
-        data_weight, index, ood_weight = shared
+    # the penalty action through a window of the set (`penalty_window`): one branch per size
+    window = penalty is not None and reads_penalty_window(config)
+    sizes = read_window_sizes(n)
+    c = first = branch = None
+    if window:
+        c = jax.lax.stop_gradient(critic.offset_weights(
+            jnp.broadcast_to(pred.tau, (batch, n)), index))  # [B, N]
+        first, branch = read_window(c, sizes)
+
+    def terms(params, _, data, shared, branch=None):  # b states -> their share of the sums
+        o, a, tau, widths, y, y_weights, a_ood, c = data
+        data_weight, index, ood_weight, first = shared
         if a_ood is None:
             z = critic.quantiles(params, o, a, Fractions(tau, widths, pred.full))  # [E, b, N]
             ood = jnp.zeros(z.shape[0])
+        elif branch is not None:  # the dataset action's N rows and M x window the others'
+            z, z_ood = critic.quantiles_and_read(params, o, a, a_ood, tau, c, first,
+                                                 sizes[branch])  # [E, b, N], [E, b, M]
+            ood = jnp.sum(z_ood, axis=(1, 2)) / (batch * m)  # [E]
         else:  # all 1 + M actions of a state in one pass, sharing phi(tau_i)
             actions = jnp.concatenate([a[:, None, :], a_ood], axis=1)  # [b, 1 + M, A]
             z_all = critic.quantiles(params, o[:, None, :], actions, Fractions(
@@ -400,9 +427,10 @@ def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pre
 
     data = (obs, act, jnp.broadcast_to(pred.tau, (batch, n)),
             jnp.broadcast_to(pred.widths, (batch, n)), target,
-            jnp.broadcast_to(target_weights, target.shape), ood_action)
-    shared = (data_weight, jnp.asarray(index), jnp.asarray(ood_weight))
-    value, (qr, data_term, ood) = block_sum(terms, blocks, params, (), data, shared)
+            jnp.broadcast_to(target_weights, target.shape), ood_action, c)
+    shared = (data_weight, jnp.asarray(index), jnp.asarray(ood_weight), first)
+    value, (qr, data_term, ood) = block_sum(terms, blocks, params, (), data, shared,
+                                            (branch, len(sizes)) if window else None)
     return value, qr, data_term, ood
 
 
