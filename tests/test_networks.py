@@ -981,11 +981,14 @@ def test_quantiles_in_blocks_equal_the_whole_batch(mqn_params, iqn_params, kind,
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
 
 
-@pytest.mark.parametrize("dtype", [None, jnp.bfloat16])
-def test_dense_as_rows_equals_dense_on_lead_axes(dtype):
+@pytest.mark.parametrize("dtype, copy", [(None, True), (None, False), (jnp.bfloat16, True)])
+def test_dense_as_rows_equals_dense_on_lead_axes(dtype, copy, monkeypatch):
     """`rows_dot_general` (the matmul read as rows [R, K]) gives nn.Dense's values and
-    gradients on inputs with several lead axes, in fp32 and with bf16 inputs; its fp32
-    values equal a NumPy matmul."""
+    gradients on inputs with several lead axes, in fp32 (its weight gradient from a
+    transposed copy of the rows or not, `ROWS_WEIGHT_GRADIENT_COPY`: the copy is in the
+    program only where asked, fp32) and with bf16 inputs; its fp32 values equal a NumPy
+    matmul."""
+    monkeypatch.setattr(networks, "ROWS_WEIGHT_GRADIENT_COPY", copy)
     rng = np.random.default_rng(3)
     x = rng.standard_normal((3, 4, 5, 16)).astype(np.float32)
     cotangent = rng.standard_normal((3, 4, 5, 8)).astype(np.float32)
@@ -1000,6 +1003,9 @@ def test_dense_as_rows_equals_dense_on_lead_axes(dtype):
     out, grads = value_and_grads(rows)
     out_plain, grads_plain = value_and_grads(plain)
     assert out.shape == (3, 4, 5, 8) and out.dtype == jnp.float32
+    jaxpr = str(jax.make_jaxpr(jax.grad(lambda p: jnp.sum(rows.apply(p, x) * cotangent)))(
+        params))
+    assert ("optimization_barrier" in jaxpr) == (copy and dtype is None)
     for a, b in zip(jax.tree.leaves((out, grads)), jax.tree.leaves((out_plain, grads_plain)),
                     strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)

@@ -27,6 +27,9 @@ MATMUL_DTYPES = ("float32", "bfloat16")
 # layer's weight gradient contracts one axis instead of several, which spares XLA's CPU
 # backend a transposing copy of the output gradient per matmul (docs/performance.md).
 FLAT_ROWS = "mix"
+# A layer read as rows computes its weight gradient from a transposed copy of its input
+# (`rows_matmul`), True, or lets autodiff contract the rows of both operands, False
+ROWS_WEIGHT_GRADIENT_COPY = True
 # ScalarQ (CQL's and SAC's critics) reads its inputs as rows [R, S+A] for the same reason
 FLAT_Q_ROWS = True
 # How `Critic.read_index_reduced` back-propagates each fraction's column (the third layer's
@@ -56,9 +59,34 @@ def dense_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_ele
     if as_rows:
         lhs = lhs.reshape(-1, lhs.shape[-1])  # [R, K]
         dimension_numbers = (((1,), rhs_contracting), batch)
+    if (as_rows and ROWS_WEIGHT_GRADIENT_COPY and dtype is None and precision is None
+            and preferred_element_type is None and rhs_contracting == (0,) and rhs.ndim == 2):
+        return rows_matmul(lhs, rhs).reshape(lead + rhs.shape[-1:])
     out = jax.lax.dot_general(lhs, rhs, dimension_numbers, precision=precision,
                               preferred_element_type=preferred_element_type)
     return out.reshape(lead + out.shape[-1:]) if as_rows else out
+
+
+@jax.custom_vjp
+def rows_matmul(x, w):
+    """x [R, K] @ w [K, F] -> [R, F], whose weight gradient x^T g reads a transposed copy of
+    x: XLA's CPU backend runs a dot that contracts the rows of both operands on a slower
+    kernel than YNNPACK's, so the copy (an `optimization_barrier` keeps it) pays for itself
+    (`ROWS_WEIGHT_GRADIENT_COPY`, docs/performance.md)."""
+    return x @ w
+
+
+def _rows_matmul_fwd(x, w):
+    return x @ w, (x, w)
+
+
+def _rows_matmul_bwd(residuals, g):
+    x, w = residuals
+    x_t = jax.lax.optimization_barrier(x.T)  # [K, R], materialised
+    return jax.lax.dot_general(g, w, (((1,), (1,)), ((), ()))), x_t @ g  # [R, K], [K, F]
+
+
+rows_matmul.defvjp(_rows_matmul_fwd, _rows_matmul_bwd)
 
 
 bf16_dot_general = functools.partial(dense_dot_general, dtype=jnp.bfloat16)
