@@ -377,7 +377,9 @@ def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pre
     penalty: None (ood = 0), or (actions [B, M, A], index, w) of a penalty read at the
     prediction's own fractions (`penalty_in_prediction`): ood_k is the mean over states and
     actions of Z_k(s, a_m, tau_index), evaluated in the same pass as the dataset actions, the
-    fraction features phi(tau_i) computed once for all 1 + M actions of a state.
+    fraction features phi(tau_i) computed once for all 1 + M actions of a state; with
+    `penalty_window`, the M actions only at the window of fractions the index needs
+    (`networks.Critic.quantiles_and_read`, one branch per window size).
 
     With `critic_batch_blocks` > 1, it is a sum over blocks of states computed with its
     gradient block by block (`blocks.block_sum`), each block's activations back-propagated
