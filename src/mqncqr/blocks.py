@@ -105,7 +105,7 @@ def block_sum(fn, blocks: int, params, inputs, data, shared=(), branch=None):
     inside one `lax.switch`, the switch outside the differentiation: differentiating through
     a switch would keep every branch's residuals, zeros where a branch is not taken. The
     index should not be batched under a vmap (over seeds), where a switch on a batched index
-    runs every branch (`networks.union_range` gives the lanes' union).
+    runs every branch (`networks.read_window` gives the lanes' union).
     """
     data, shared = jax.lax.stop_gradient((data, shared))
     fns = ((fn,) if branch is None else

@@ -449,9 +449,8 @@ class Critic:
         obs = jnp.broadcast_to(obs, lead + obs.shape[-1:])
         act = jnp.broadcast_to(act, lead + act.shape[-1:])
         c = jax.lax.stop_gradient(self.column_weights(tau, weights))  # [..., N]
-        first, last = _loop_range(c)
         sizes = window_sizes(n)
-        branch = window_branch(sizes, first, last)
+        first, branch = read_window(c, sizes)
         module = self.module
 
         def columns(m, obs, act, tau):  # -> [..., K]: an MQN's gaps, an IQN's quantiles
@@ -500,7 +499,6 @@ class Critic:
             return total
 
         return jax.vmap(one)(params)
-
 
     def quantiles_and_read(self, params, obs, act, others, tau, c, first, size: int):
         """Z at a full sorted set for one action, and beside it Z at one position of the same
@@ -602,7 +600,8 @@ def read_window_sizes(n: int) -> list[int]:
 def read_window(c, sizes):
     """(first fraction, index into `sizes` of the smallest window) that holds every non-zero
     column weight of c [..., N], over all inputs; under a vmap (over seeds), of every lane
-    (unbatched, so that a `lax.switch` on it stays one branch)."""
+    (unbatched, so that a `lax.switch` on it stays one branch). Both windows use it:
+    `Critic.weighted_sum`'s and `Critic.quantiles_and_read`'s."""
     first, last = _loop_range(c)
     return first, window_branch(sizes, first, last)
 

@@ -397,11 +397,11 @@ def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pre
     # the penalty action through a window of the set (`penalty_window`): one branch per size
     window = penalty is not None and reads_penalty_window(config)
     sizes = read_window_sizes(n)
-    c = first = branch = None
+    c = first = size_index = None
     if window:
         c = jax.lax.stop_gradient(critic.offset_weights(
             jnp.broadcast_to(pred.tau, (batch, n)), index))  # [B, N]
-        first, branch = read_window(c, sizes)
+        first, size_index = read_window(c, sizes)
 
     def terms(params, _, data, shared, branch=None):  # b states -> their share of the sums
         o, a, tau, widths, y, y_weights, a_ood, c = data
@@ -432,7 +432,7 @@ def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pre
             jnp.broadcast_to(target_weights, target.shape), ood_action, c)
     shared = (data_weight, jnp.asarray(index), jnp.asarray(ood_weight), first)
     value, (qr, data_term, ood) = block_sum(terms, blocks, params, (), data, shared,
-                                            (branch, len(sizes)) if window else None)
+                                            (size_index, len(sizes)) if window else None)
     return value, qr, data_term, ood
 
 
