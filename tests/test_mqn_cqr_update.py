@@ -7,6 +7,7 @@ import functools
 import math
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -557,6 +558,17 @@ def test_penalty_gaps_by_fraction_equal_the_whole_set(overrides, monkeypatch):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
 
 
+def _reduce_or_rows(jaxpr) -> set:
+    """The leading sizes of the operands of every `any` (reduce_or) in a jaxpr."""
+    rows = set()
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "reduce_or" and eqn.invars[0].aval.ndim > 1:
+            rows.add(eqn.invars[0].aval.shape[0])
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            rows |= _reduce_or_rows(sub)
+    return rows
+
+
 @pytest.mark.parametrize("window, anchor", [(True, "bottom"), (True, "median"),
                                            (False, "bottom")])
 def test_paper_penalty_in_prediction_equals_the_penalty_alone(monkeypatch, window, anchor):
@@ -596,6 +608,12 @@ def test_paper_penalty_in_prediction_equals_the_penalty_alone(monkeypatch, windo
                                                       fractions, jnp.asarray(3)),
             jnp.asarray(0.0)))(state.critic_params))
         assert ("scan" in jaxpr) == blocked, config.critic_batch_blocks
+    if window:  # the bottom anchor's window is read from one row: no reduction over the batch
+        closed = jax.make_jaxpr(lambda p: mqn_cqr.critic_loss_of(
+            p, fused, batch, pred, target, targ.weights, (ood_action, jnp.zeros((BATCH, 1)),
+                                                          fractions, jnp.asarray(3)),
+            jnp.asarray(0.0)))(state.critic_params)
+        assert (BATCH in _reduce_or_rows(closed.jaxpr)) == (anchor == "median")
     lanes = jax.jit(jax.vmap(loss_and_grad(fused), in_axes=(None, 0)))
     lanes_jaxpr = str(jax.make_jaxpr(lanes)(state.critic_params, jnp.asarray([3, 19])))
     assert ("cond[" in lanes_jaxpr) == window
@@ -636,3 +654,26 @@ def test_critic_blocks_split_hopper_sized_passes_but_not_pointmass_sized_ones():
     quick start's PointMass (batch 128, N = 16, hidden 64) whole, where blocks were slower."""
     assert networks.block_count(256, 32, 8, width=256) == 8
     assert networks.block_count(128, 16, 8, width=64) == 1
+
+
+@pytest.mark.parametrize("size, spread", [(24, True), (26, False)])
+def test_head_diagnostics_read_rows_spread_over_the_batch(size, spread):
+    """The logged diagnostics are `critic_diagnostics` of every (B / rows)-th state and action
+    where rows divides the batch (so a split batch holds as many on each device), else of the
+    first rows."""
+    config = _config()
+    critic, params = config.critic_net, _initial_state("mqn").critic_params
+    rng = np.random.default_rng(0)
+    obs = jnp.asarray(rng.standard_normal((size, OBS_DIM)), jnp.float32)
+    act = jnp.asarray(rng.uniform(-1, 1, (size, ACT_DIM)), jnp.float32)
+    batch = Batch(obs=obs, actions=act, rewards=None, next_obs=None, dones=None)
+    rows = np.arange(0, size, size // 6)[:6] if spread else np.arange(6)
+    got = mqn_cqr.head_diagnostics(critic, params, batch, 6, jax.random.PRNGKey(4))
+    want = mqn_cqr.critic_diagnostics(critic, params, obs[rows], act[rows], jax.random.PRNGKey(4))
+    assert got.keys() == want.keys()
+    for key in want:
+        np.testing.assert_allclose(got[key], want[key], rtol=1e-6, err_msg=key)
+    other = mqn_cqr.critic_diagnostics(critic, params, obs[rows + 1], act[rows + 1],
+                                       jax.random.PRNGKey(4))
+    assert float(got["z_mean"]) != float(other["z_mean"])  # the rows read do matter
+

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 
@@ -944,6 +945,24 @@ def test_offset_weights_reproduce_the_offsets(n, data):
     if anchor == "bottom" and gap_weight == "count":  # closed form: 1/(10N) up to the index
         np.testing.assert_allclose(weights, np.where(np.arange(n) <= index, 1 / (10 * n), 0)
                                    * np.ones((3, 1)), rtol=1e-6)
+    if critic.offset_weights_shared():  # one row gives every row's
+        np.testing.assert_array_equal(weights, np.broadcast_to(weights[:1], weights.shape))
+
+
+@pytest.mark.parametrize("anchor", ANCHORS)
+@pytest.mark.parametrize("gap_weight", GAP_WEIGHTS)
+def test_offset_weights_are_called_shared_only_where_no_row_can_differ(anchor, gap_weight):
+    """`offset_weights_shared` (the penalty window read from one row) is False wherever two
+    sets of fractions give different weights: one set below 0.5 and one above do."""
+    tau = jnp.asarray(np.stack([np.linspace(0.01, 0.4, 6), np.linspace(0.6, 0.99, 6)]),
+                      jnp.float32)
+    critic = _critic(anchor=anchor, gap_weight=gap_weight)
+    weights = np.asarray(critic.offset_weights(tau, 1))
+    assert critic.offset_weights_shared() == np.array_equal(weights[0], weights[1])
+    iqn = dataclasses.replace(critic, kind="iqn")
+    assert iqn.offset_weights_shared()
+    np.testing.assert_array_equal(np.asarray(iqn.offset_weights(tau, 1)),
+                                  np.broadcast_to(np.eye(6)[1], (2, 6)))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -406,6 +406,12 @@ class Critic:
                                    tau.shape)
         return self.column_weights(tau, one_hot)
 
+    def offset_weights_shared(self) -> bool:
+        """Whether :meth:`offset_weights` of an index is the same for every sorted set of
+        fractions, so that one row gives every row's: an IQN's one-hot, and the bottom
+        anchor's `count` weights (c_j = 1/(10N) for j <= index, whatever the tau_j)."""
+        return self.kind == "iqn" or (self.anchor == "bottom" and self.gap_weight == "count")
+
     def column_weights(self, tau, weights):
         """c with sum_k weights_k Z(tau)_k = sum_k weights_k base + sum_j c_j column_j: the
         transpose of the offsets' linear map applied to the weights (an IQN's columns are its

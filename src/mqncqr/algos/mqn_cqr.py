@@ -22,7 +22,7 @@ from mqncqr.algos.common import (
     target_entropy_of,
     temperature_step,
 )
-from mqncqr.blocks import block_sum, merge_blocks, split_blocks
+from mqncqr.blocks import block_sum, merge_blocks, replicated_rows, rows_apply, split_blocks
 from mqncqr.data.dataset import Batch
 from mqncqr.diagnostics import crossing_ratio, tail_means
 from mqncqr.fractions import SCHEMES, Fractions, fixed_fractions, sample_fractions
@@ -364,6 +364,12 @@ def gap_weight_in_loss(config: MQNCQRConfig, log_alpha_prime):
     return jax.lax.stop_gradient(slope(jnp.zeros(1))[0])
 
 
+# `prediction_terms` reads the penalty window from one row of weights where every row's are
+# the same (`Critic.offset_weights_shared`); False reads it from the whole batch (the A/B of
+# docs/performance.md)
+WINDOW_FROM_ONE_ROW = True
+
+
 def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pred: Fractions,
                      target, target_weights, data_weight, penalty=None):
     """The critic loss's terms that read Z at the dataset actions, and their gradient.
@@ -399,9 +405,13 @@ def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pre
     sizes = read_window_sizes(n)
     c = first = size_index = None
     if window:
+        # where the weights are the same in every row, the window is read from one row: no
+        # reduction over the batch, which a split batch would sum across its devices
+        rows = 1 if WINDOW_FROM_ONE_ROW and critic.offset_weights_shared() else batch
         c = jax.lax.stop_gradient(critic.offset_weights(
-            jnp.broadcast_to(pred.tau, (batch, n)), index))  # [B, N]
+            jnp.broadcast_to(pred.tau, (batch, n))[:rows], index))  # [rows, N]
         first, size_index = read_window(c, sizes)
+        c = jnp.broadcast_to(c, (batch, n))  # [B, N]
 
     def terms(params, _, data, shared, branch=None):  # b states -> their share of the sums
         o, a, tau, widths, y, y_weights, a_ood, c = data
@@ -564,7 +574,8 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
                                            config.released_cvar_clip)  # [B, K], [B, K]
 
     def actor_loss_fn(actor_params):
-        action, logp = tanh_gaussian_sample(keys[7], *actor.apply(actor_params, batch.obs))
+        action, logp = tanh_gaussian_sample(keys[7], *rows_apply(
+            actor.apply, actor_params, batch.obs))
         with jax.named_scope("actor_risk"):
             value = actor_risk_sum(config, critic, critic_params, batch.obs, action, risk_at,
                                    risk_weights) / batch_size  # mean_s min_k rho(Z_k(s, a))
@@ -609,20 +620,35 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
         target_mean=jnp.mean(target),
     )
     if config.diagnostics_batch > 0:
-        head = jax.tree.map(lambda x: x[: config.diagnostics_batch], batch)
-        with jax.named_scope("diagnostics"):
-            metrics.update(critic_diagnostics(critic, critic_params, head, keys[9]))
+        metrics.update(head_diagnostics(critic, critic_params, batch, config.diagnostics_batch,
+                                        keys[9]))
     return new_state, metrics
 
 
-def critic_diagnostics(critic: Critic, critic_params, batch: Batch, key) -> dict:
-    """SPEC 5: crossing ratio, Z_low/Z_mean/Z_high on the batch, Q of data vs random actions."""
-    batch_size, act_dim = batch.actions.shape
+def head_diagnostics(critic: Critic, critic_params, batch: Batch, rows: int, key) -> dict:
+    """`critic_diagnostics` on `rows` of the batch's states and actions: every (B / rows)-th
+    where that divides, else the first. Spread so, a batch split across devices holds as many
+    of them on each device; they are gathered on each device (`blocks.replicated_rows`): one
+    exchange, then no sum across devices for any of the diagnostics."""
+    size = batch.actions.shape[0]
+    if size % rows == 0:
+        pick = lambda x: x.reshape((rows, size // rows) + x.shape[1:])[:, 0]  # noqa: E731
+    else:
+        pick = lambda x: x[:rows]  # noqa: E731
+    obs, actions = replicated_rows((pick(batch.obs), pick(batch.actions)))
+    with jax.named_scope("diagnostics"):
+        return critic_diagnostics(critic, critic_params, obs, actions, key)
+
+
+def critic_diagnostics(critic: Critic, critic_params, obs, actions, key) -> dict:
+    """SPEC 5: crossing ratio, Z_low/Z_mean/Z_high on the batch's states and actions, Q of data
+    vs random actions. obs [b, S], actions [b, A]."""
+    batch_size, act_dim = actions.shape
     fixed = fixed_fractions(batch_size, 32)
     first = jax.tree.map(lambda p: p[:1], critic_params)  # critic 0 only
-    z_data = jax.lax.stop_gradient(critic.quantiles(first, batch.obs, batch.actions, fixed)[0])
+    z_data = jax.lax.stop_gradient(critic.quantiles(first, obs, actions, fixed)[0])
     random_action = jax.random.uniform(key, (batch_size, act_dim), minval=-1, maxval=1)
-    z_rand = jax.lax.stop_gradient(critic.quantiles(first, batch.obs, random_action, fixed)[0])
+    z_rand = jax.lax.stop_gradient(critic.quantiles(first, obs, random_action, fixed)[0])
     z_low, z_mean, z_high = tail_means(z_data, fixed.tau)
     return dict(crossing_ratio=crossing_ratio(z_data), z_low=z_low, z_mean=z_mean,
                 z_high=z_high, q_data=z_mean, q_random=jnp.mean(z_rand))

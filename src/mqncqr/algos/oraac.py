@@ -16,7 +16,7 @@ import optax
 from flax import struct
 
 from mqncqr.algos.common import soft_update
-from mqncqr.algos.mqn_cqr import critic_diagnostics
+from mqncqr.algos.mqn_cqr import head_diagnostics
 from mqncqr.data.dataset import Batch
 from mqncqr.fractions import Fractions, sample_fractions
 from mqncqr.losses import quantile_huber_loss, vae_loss
@@ -223,8 +223,8 @@ def update(config: ORAACConfig, state: ORAACState, batch: Batch, key):
                    risk_value=-actor_loss, vae_loss=vae_total, vae_reconstruction=recon,
                    vae_kl=kl, target_mean=jnp.mean(target))
     if config.diagnostics_batch > 0:
-        head = jax.tree.map(lambda x: x[: config.diagnostics_batch], batch)
-        metrics.update(critic_diagnostics(critic, critic_params, head, keys[6]))
+        metrics.update(head_diagnostics(critic, critic_params, batch, config.diagnostics_batch,
+                                        keys[6]))
     return new_state, metrics
 
 
