@@ -226,3 +226,17 @@ def test_resume_answers_help(capsys):
 def test_argument_free_commands_answer_help(command, capsys):
     code, out, _ = run_cli([command, "--help"], capsys)
     assert code == 0 and out.startswith(f"usage: mqncqr {command}")
+
+
+def test_train_notes_when_its_steps_run_past_the_actors_decay():
+    """The note `mqncqr train` prints when --steps runs past the actor's learning-rate
+    decay, and none otherwise (no decay, or a run that ends within it)."""
+    from mqncqr.algos.mqn_cqr import MQNCQRConfig
+    from mqncqr.cli import actor_frozen_note
+
+    decayed = MQNCQRConfig(actor_lr_decay_start=8000, actor_lr_decay_steps=4000)
+    note = actor_frozen_note(decayed, 20_000)
+    assert "at update 12000" in note and "the last 8000 of --steps 20000" in note
+    assert actor_frozen_note(decayed, 12_000) is None
+    assert actor_frozen_note(decayed, 3000) is None
+    assert actor_frozen_note(MQNCQRConfig(), 10**6) is None

@@ -677,3 +677,38 @@ def test_head_diagnostics_read_rows_spread_over_the_batch(size, spread):
                                        jax.random.PRNGKey(4))
     assert float(got["z_mean"]) != float(other["z_mean"])  # the rows read do matter
 
+
+@settings(max_examples=30, deadline=None)
+@given(start=st.integers(0, 50), length=st.integers(1, 50), count=st.integers(0, 120))
+def test_actor_learning_rate_is_held_then_follows_a_cosine_to_zero(start, length, count):
+    """lr(t) = lr before the start, lr (1 + cos(pi (t - start) / steps)) / 2 during the decay,
+    0 after it; with no decay steps, lr itself."""
+    config = _config(actor_lr=3e-4, actor_lr_decay_start=start, actor_lr_decay_steps=length)
+    rate = float(mqn_cqr.actor_learning_rate(config)(count))
+    done = min(max(count - start, 0), length) / length
+    np.testing.assert_allclose(rate, 3e-4 * 0.5 * (1 + np.cos(np.pi * done)), rtol=1e-5,
+                               atol=1e-12)
+    assert mqn_cqr.actor_learning_rate(_config(actor_lr=3e-4)) == 3e-4
+
+
+def test_the_actor_stays_as_it_is_once_its_learning_rate_has_decayed():
+    """Held for one update, decayed over one: the first two updates move the actor (lr > 0),
+    the third (lr 0) moves the critics only (the schedule counts the updates in the
+    optimiser's state, which checkpoints keep)."""
+    config = _config(penalty="none", actor_lr_decay_start=1, actor_lr_decay_steps=1)
+    config.validate()
+    state = jax.jit(mqn_cqr.init, static_argnums=(0, 1, 2))(config, OBS_DIM, ACT_DIM,
+                                                              jax.random.PRNGKey(0))
+    step = jax.jit(functools.partial(mqn_cqr.update, config))
+    batch = _batch(0)
+    moved = []
+    for i in range(3):
+        new, _ = step(state, batch, jax.random.PRNGKey(i))
+        moved.append([not np.array_equal(a, b) for a, b in zip(
+            _leaves(state.actor_params), _leaves(new.actor_params), strict=True)])
+        assert any(not np.array_equal(a, b) for a, b in zip(
+            _leaves(state.critic_params), _leaves(new.critic_params), strict=True))
+        state = new
+    assert all(moved[0]) and any(moved[1]) and not any(moved[2])
+    with pytest.raises(ValueError, match="actor_lr_decay_steps=-1 must be >= 0"):
+        _config(actor_lr_decay_steps=-1).validate()

@@ -97,6 +97,18 @@ def _validate_with_flags(config, flags: dict[str, str] | None = None) -> None:
         raise CliError(err.for_flags(cli_flags(config) if flags is None else flags)) from None
 
 
+def actor_frozen_note(config, steps: int) -> str | None:
+    """What to tell a user whose --steps run past the end of the actor's learning-rate decay
+    (the actor then stays as it is), or None."""
+    length = getattr(config, "actor_lr_decay_steps", 0)
+    end = getattr(config, "actor_lr_decay_start", 0) + length
+    if length <= 0 or steps <= end:
+        return None
+    return (f"the actor's learning rate decays to 0 at update {end} (--actor-lr-decay-start "
+            f"+ --actor-lr-decay-steps), so the actor stays as it is for the last "
+            f"{steps - end} of --steps {steps}")
+
+
 def _fail(message: str) -> int:
     print(f"mqncqr: error: {message}", file=sys.stderr)
     return 2
@@ -141,6 +153,8 @@ def cmd_train(argv: list[str]) -> int:
     run, config = parsed.run, parsed.config
     run.validate()
     _validate_with_flags(config)
+    if note := actor_frozen_note(config, run.steps):
+        print(f"mqncqr: note: {note}", file=sys.stderr)
     generated = (("--dataset-size", run.dataset_size is not None),
                  ("--dataset-seed", run.dataset_seed != RunArgs.dataset_seed))
     ignored = [flag for flag, given in generated if given]

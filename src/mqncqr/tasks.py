@@ -78,11 +78,16 @@ def _pointmass() -> Task:
 #   a quickly decaying multiplier erased it for good; w = 0.01 fixed: -33 vs -17);
 # * backup_entropy off: the soft bonus made lingering by the goal worth more than reaching
 #   it (the critic read Z > 0 in the corner although every reward is <= -0.1);
-# * faster critic (lr 1e-3, target rate 0.02): the tail reaches the start state in time.
+# * faster critic (lr 1e-3, target rate 0.02): the tail reaches the start state in time;
+# * the actor's learning rate held for 8000 updates, then cosine-decayed to 0 at the last:
+#   with it constant, evaluations still swung at 12,000 updates (seed 0 ended at worst-0.1
+#   -20.0 after -9.7 at 9000); decayed over the whole run, the policies settled early on
+#   slower detours (worst-0.1 -11.4 to -14.2 over 5 seeds, against -9.6 to -11.4).
 POINTMASS_CONFIG = (("hidden", 64), ("actor_hidden", 64), ("n_quantiles", 16),
                     ("n_target_quantiles", 16), ("n_risk_quantiles", 16), ("batch_size", 128),
                     ("penalty", "none"), ("backup_entropy", False), ("critic_lr", 1e-3),
                     ("target_update_rate", 0.02), ("actor_lr", 3e-4),
+                    ("actor_lr_decay_start", 8000), ("actor_lr_decay_steps", 4000),
                     ("num_penalty_actions", 2), ("grid_size", 2), ("min_z_weight", 1.0),
                     ("lagrange_lr", 1e-2))
 

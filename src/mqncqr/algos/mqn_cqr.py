@@ -98,6 +98,14 @@ class MQNCQRConfig:
     """Critic Adam learning rate."""
     actor_lr: float = 3e-5
     """Actor Adam learning rate."""
+    actor_lr_decay_start: int = 0
+    """With `actor_lr_decay_steps` > 0: the update at which the actor's learning rate starts
+    its cosine decay."""
+    actor_lr_decay_steps: int = 0
+    """Cosine-decay the actor's learning rate from `actor_lr` to 0 over this many updates,
+    from `actor_lr_decay_start` on (0 at and after their end); 0 keeps it constant (SPEC
+    2). Lets the policy settle at the end of a run whose evaluations still swing
+    (docs/pointmass.md)."""
     batch_size: int = 256
     """Minibatch size B."""
     penalty: str = "cql"
@@ -178,7 +186,8 @@ class MQNCQRConfig:
                      positive=("critic_lr", "actor_lr", "lagrange_lr", "alpha_lr", "gap_scale",
                                "kappa", "alpha"),
                      unit=("gamma",), rates=("target_update_rate",),
-                     nonnegative=("min_z_weight",))
+                     nonnegative=("min_z_weight", "actor_lr_decay_start",
+                                  "actor_lr_decay_steps"))
         RiskMeasure.parse(self.risk)
         actions = 3 * self.num_penalty_actions
         if self.penalty_chunks > 1 and (self.penalty != "cql" or actions % self.penalty_chunks):
@@ -210,8 +219,20 @@ class TrainState:
     act_dim: int = struct.field(pytree_node=False, default=1)
 
 
+def actor_learning_rate(config: MQNCQRConfig):
+    """The actor's learning rate: `actor_lr`, or a schedule of the update count that holds it
+    until `actor_lr_decay_start` and then decays it to 0 along a cosine over
+    `actor_lr_decay_steps` updates."""
+    if config.actor_lr_decay_steps <= 0:
+        return config.actor_lr
+    return optax.join_schedules(
+        [optax.constant_schedule(config.actor_lr),
+         optax.cosine_decay_schedule(config.actor_lr, config.actor_lr_decay_steps)],
+        [config.actor_lr_decay_start])
+
+
 def _optimizers(config: MQNCQRConfig):
-    return (optax.adam(config.actor_lr), optax.adam(config.critic_lr),
+    return (optax.adam(actor_learning_rate(config)), optax.adam(config.critic_lr),
             optax.adam(config.alpha_lr), optax.adam(config.lagrange_lr))
 
 
