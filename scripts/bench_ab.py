@@ -115,6 +115,17 @@ def run(case_name: str, field: str, values: list, calls: int, patches: dict | No
             "patches": patches or {}, "timings": timings, "machine": bench.machine()}
 
 
+def parse_patches(parser, items: list) -> dict:
+    """--patch's MODULE.NAME=JSON items -> {"module.NAME": value}, or the parser's error."""
+    patches = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or "." not in name:
+            parser.error(f"--patch takes MODULE.NAME=VALUE, got {item!r}")
+        patches[name] = _parse(value)
+    return patches
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--case", required=True, choices=list(bench.CASES))
@@ -127,13 +138,7 @@ def main():
     parser.add_argument("--calls", type=int, default=8, help="timed calls per value")
     parser.add_argument("--json", help="write the timings here")
     args = parser.parse_args()
-    patches = {}
-    for item in args.patch:
-        name, sep, value = item.partition("=")
-        if not sep or "." not in name:
-            parser.error(f"--patch takes MODULE.NAME=VALUE, got {item!r}")
-        patches[name] = _parse(value)
-    result = run(args.case, args.field, args.values, args.calls, patches)
+    result = run(args.case, args.field, args.values, args.calls, parse_patches(parser, args.patch))
     if args.json:
         write_json_atomic(args.json, result)
 

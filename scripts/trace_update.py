@@ -37,6 +37,7 @@ import tempfile
 import time
 
 import jax
+from bench_ab import constants, parse_patches
 
 from mqncqr import bench
 from mqncqr.io import write_json_atomic
@@ -176,8 +177,14 @@ def main():
     parser.add_argument("--calls", type=int, default=3, help="traced calls of the program")
     parser.add_argument("--top", type=int, default=25, help="ops listed")
     parser.add_argument("--json", help="write the trace summary here")
+    parser.add_argument("--patch", nargs="*", default=[], metavar="MODULE.NAME=JSON",
+                        help="module constants set while the program is traced "
+                        "(blocks.PACK_DEVICE_SUMS=true)")
     args = parser.parse_args()
-    result = trace(args.case, args.calls, args.top)
+    patches = parse_patches(parser, args.patch)
+    with constants(patches):
+        result = trace(args.case, args.calls, args.top)
+    result["patches"] = patches
     print(f"{args.case}: {result['wall_ms_per_update']:.0f} ms per update (wall), "
           f"{result['op_ms_per_update']:.0f} ms of op time, "
           f"{result['ops_in_flight_on_average']:.2f} ops in flight on average, on "

@@ -3,15 +3,18 @@ direct autodiff of the whole batch and NumPy."""
 
 from __future__ import annotations
 
+import contextlib
 import functools
 
 import jax
 import jax.extend
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from mqncqr import blocks as blocks_module
 from mqncqr.blocks import (
     batch_split,
     block_sum,
@@ -167,18 +170,35 @@ def test_packed_psum_equals_the_psum_of_every_leaf_in_one_sum_per_dtype(seed):
                                      out_specs=jax.sharding.PartitionSpec()))
 
     packed = summed(lambda t: packed_psum(t, "batch"))
-    got = packed(tree)
+    with _packing(True):
+        got = packed(tree)
+        packed_jaxpr = jax.make_jaxpr(packed)(tree).jaxpr
     for where, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
         want = leaf[0] + leaf[1]
         value = np.asarray(functools.reduce(lambda t, k: t[k.key if hasattr(k, "key") else
                                                           k.idx], where, got))
         assert value.dtype == want.dtype and value.shape == want.shape
         np.testing.assert_array_equal(value, want)
-    operands = _psum_operands(jax.make_jaxpr(packed)(tree).jaxpr)
+    operands = _psum_operands(packed_jaxpr)
     assert operands == [1, 1], operands  # a float32 sum and an int32 sum, one buffer each
-    # what it replaces: a psum per leaf, which XLA combines into one all-reduce of 4 buffers
+    # what it replaces (and is, with the switch off): a psum per leaf, which XLA combines
+    # into one all-reduce of 4 buffers
     assert _psum_operands(jax.make_jaxpr(summed(lambda t: jax.lax.psum(t, "batch")))(
         tree).jaxpr) == [1, 1, 1, 1]
+    with _packing(False):
+        assert _psum_operands(jax.make_jaxpr(summed(lambda t: packed_psum(t, "batch")))(
+            tree).jaxpr) == [1, 1, 1, 1]
+
+
+@contextlib.contextmanager
+def _packing(on: bool):
+    """`blocks.PACK_DEVICE_SUMS` set while tracing inside (a hypothesis test cannot take
+    pytest's function-scoped monkeypatch)."""
+    before, blocks_module.PACK_DEVICE_SUMS = blocks_module.PACK_DEVICE_SUMS, on
+    try:
+        yield
+    finally:
+        blocks_module.PACK_DEVICE_SUMS = before
 
 
 def _psum_operands(jaxpr) -> list:
@@ -192,13 +212,16 @@ def _psum_operands(jaxpr) -> list:
     return counts
 
 
-def test_rows_apply_under_a_split_batch_gives_the_gradient_of_the_function_itself():
+@pytest.mark.parametrize("packed", [True, False])
+def test_rows_apply_under_a_split_batch_gives_the_gradient_of_the_function_itself(packed,
+                                                                                   monkeypatch):
     """A policy-like forward on a batch split across 2 devices: the same values and parameter
     gradients as the function on one device, its gradient summed in one psum of one buffer."""
     rng = np.random.default_rng(3)
     params = {"w": jnp.asarray(rng.standard_normal((3, 5)), jnp.float32),
               "b": jnp.asarray(rng.standard_normal(5), jnp.float32)}
     rows = jnp.asarray(rng.standard_normal((8, 3)), jnp.float32)
+    monkeypatch.setattr(blocks_module, "PACK_DEVICE_SUMS", packed)
 
     def fn(p, x):  # each row alone -> (two outputs per row)
         h = jnp.tanh(x @ p["w"] + p["b"])  # [B, 5]
@@ -220,6 +243,7 @@ def test_rows_apply_under_a_split_batch_gives_the_gradient_of_the_function_itsel
     np.testing.assert_allclose(value, value_ref, rtol=1e-6)
     for a, b in zip(jax.tree.leaves(grads_ref), jax.tree.leaves(grads), strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
-    assert _psum_operands(jax.make_jaxpr(on_mesh)(params, rows).jaxpr) == [1]
+    if packed:  # off, the gradient's sums are the partitioner's (none in the jaxpr)
+        assert _psum_operands(jax.make_jaxpr(on_mesh)(params, rows).jaxpr) == [1]
     with batch_split(None):  # no mesh: the function itself, no custom rule
         assert "custom_vjp" not in str(jax.make_jaxpr(jax.grad(loss))(params, rows))

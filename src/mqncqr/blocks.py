@@ -22,9 +22,11 @@ from jax.sharding import PartitionSpec
 # the mesh a minibatch is split across while the training step is traced (`batch_split`)
 _BATCH_MESH = contextvars.ContextVar("mqncqr_batch_mesh", default=None)
 
-# sums across devices as one flat buffer per dtype (`packed_psum`, `rows_apply`); False: one
-# buffer per array, as XLA's partitioner makes them (the A/B of docs/performance.md)
-PACK_DEVICE_SUMS = True
+# True: sums across devices as one flat buffer per dtype (`packed_psum`, `rows_apply`,
+# `replicated_rows`). Off by default: on this CPU it was 5% slower, not faster (the
+# concatenation and the one large exchange cost more than the 36 small ones it saves,
+# docs/performance.md, "One exchange per sum")
+PACK_DEVICE_SUMS = False
 
 
 @contextlib.contextmanager
