@@ -75,10 +75,9 @@ CASES = {
 # choice at hopper sizes: 4 states of the 32 per device, blocks of one state) only in a
 # process with 8 devices (test_the_split_across_eight_devices_in_a_process_of_its_own);
 # the sums across devices packed into one buffer each (`blocks.PACK_DEVICE_SUMS`, off by
-# default) on the two blocked MQN-CQR paths
+# default) on the paper path, whose blocked passes, actor and diagnostics all use them
 SPLITS = [(name, 4 if name == "mqn-cqr-paper-blocked" else 2, False) for name in CASES]
-SPLITS += [("mqn-cqr-paper-blocked", 8, False), ("mqn-cqr-paper-blocked", 2, True),
-           ("mqn-cqr-cql-blocked", 2, True)]
+SPLITS += [("mqn-cqr-paper-blocked", 8, False), ("mqn-cqr-paper-blocked", 2, True)]
 
 
 @pytest.mark.parametrize("name, devices, packed", SPLITS)
