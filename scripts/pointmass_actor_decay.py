@@ -12,6 +12,8 @@ final 100-episode evaluation) to OUT.json:
 
     python scripts/pointmass_actor_decay.py --schedules whole late \
         --out docs/results/pointmass_actor_decay
+    python scripts/pointmass_actor_decay.py --schedules constant late \
+        --seeds 0 1 2 3 4 5 6 7 8 9 --out docs/results/pointmass_actor_decay_10seeds
 
 Run directories go under OUT_runs/. With `--tabulate SCHEDULE=DIR ...` it only reads
 finished `--seeds` run directories (one per schedule) and writes the table.
@@ -26,13 +28,16 @@ import subprocess
 import sys
 from pathlib import Path
 
+from mqncqr.io import write_json_atomic
+
 SCHEDULES = {"constant": ("0", "0"), "whole": ("0", "12000"), "late": ("8000", "4000")}
-SEEDS = ("0", "1", "2", "3", "4")
+SEEDS = (0, 1, 2, 3, 4)
 
 
-def train(schedule: str, out: Path) -> None:
+def train(schedule: str, out: Path, seeds) -> None:
     start, steps = SCHEDULES[schedule]
-    cmd = [sys.executable, "-m", "mqncqr", "train", "--seeds", *SEEDS, "--actor-lr-decay-start",
+    cmd = [sys.executable, "-m", "mqncqr", "train", "--seeds", *map(str, seeds),
+           "--actor-lr-decay-start",
            start, "--actor-lr-decay-steps", steps, "--no-progress", "--out", str(out)]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
@@ -52,6 +57,8 @@ def read(schedule: str, root: Path) -> dict:
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--schedules", nargs="*", default=list(SCHEDULES), choices=SCHEDULES)
+    parser.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS),
+                        help="trained in one vmapped program per schedule")
     parser.add_argument("--out", default="docs/results/pointmass_actor_decay")
     parser.add_argument("--tabulate", nargs="*", metavar="SCHEDULE=DIR",
                         help="read these finished runs instead of training")
@@ -62,9 +69,9 @@ def main():
     else:
         roots = {s: out.parent / f"{out.name}_runs" / s for s in args.schedules}
         for schedule, root in roots.items():
-            train(schedule, root)
+            train(schedule, root, args.seeds)
     results = [read(schedule, Path(root)) for schedule, root in roots.items()]
-    out.with_suffix(".json").write_text(json.dumps(results, indent=1) + "\n")
+    write_json_atomic(out.with_suffix(".json"), results)
     for result in results:
         print(result["schedule"])
         for seed, row in result["seeds"].items():
