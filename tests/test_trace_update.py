@@ -5,6 +5,7 @@ from __future__ import annotations
 import collections
 import importlib.util
 import pathlib
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -17,7 +18,11 @@ from mqncqr.algos import mqn_cqr
 _PATH = pathlib.Path(__file__).resolve().parents[1] / "scripts" / "trace_update.py"
 _spec = importlib.util.spec_from_file_location("trace_update", _PATH)
 trace_update = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(trace_update)
+sys.path.insert(0, str(_PATH.parent))  # it imports bench_ab, as it does when run as a script
+try:
+    _spec.loader.exec_module(trace_update)
+finally:
+    sys.path.remove(str(_PATH.parent))
 
 
 @pytest.mark.parametrize("m, k, n", [(8, 16, 4), (32, 3, 64)])
