@@ -120,10 +120,13 @@ for _name in ("mqn-cqr-cql", "mqn-cqr-cql-fast", "mqn-cqr-paper", "mqn-cqr-paper
     for _devices in (2, 4, 8):
         CASES[f"{_name}-{_devices}dev"] = dataclasses.replace(CASES[_name],
                                                               batch_devices=_devices)
-# and the bf16 variants at 8 devices: on a CPU with AMX, bf16 matmuls run at about 4x the
-# fp32 rate; does that survive the split, where the elementwise work is most of the update?
+# and the bf16 variants split: on a CPU with AMX (8 devices by `auto`) or AVX-512 bf16 (Zen 4,
+# 2 devices) bf16 matmuls run at 2-5x the fp32 rate; does that survive the split, where the
+# elementwise work is most of the update?
 for _name in ("mqn-cqr-cql-bf16", "mqn-cqr-cql-fast-bf16", "mqn-cqr-paper-bf16"):
-    CASES[f"{_name}-8dev"] = dataclasses.replace(CASES[_name], batch_devices=8)
+    for _devices in (2, 8):
+        CASES[f"{_name}-{_devices}dev"] = dataclasses.replace(CASES[_name],
+                                                              batch_devices=_devices)
 # what `mqncqr bench` runs without --cases: everything that fits a 24 GiB, 2-core machine,
 # except the -8dev cases: naming one makes JAX create 8 CPU devices for the whole bench,
 # which slow its 1-device cases (SAC -37%, docs/performance.md), so they are run on their own
