@@ -281,6 +281,12 @@ def test_cpu_compiler_options_where_measured_and_only_what_xla_accepts(monkeypat
     for name in ("iqn-cqr", "cql", "oraac", "bc"):  # not measured: XLA's defaults
         algo = algos.get_algorithm(name)
         assert options(get_task("pointmass").configure(algo.default_config()), algo=algo) == {}
+    cql = algos.get_algorithm("cql")
+    sac = dataclasses.replace(cql.default_config(), cql_penalty=False, q_layers=2)  # 0.6 GFLOP
+    assert train_module.update_gflop(cql, sac, 11, 3) < algos.YNN_DOTS_ONLY_BELOW_GFLOP
+    assert options(sac, algo=cql) == algos.YNN_DOTS_ONLY
+    assert options(sac, devices=2, algo=cql) == {}
+    assert options(dataclasses.replace(sac, hidden=1024), algo=cql) == {}  # 8x the FLOP
     unknown = dataclasses.replace(mqn, cpu_compiler_options=lambda c, d, g: {
         "xla_an_option_no_xla_has": True})
     assert options(small, algo=unknown) == {}  # refused: none

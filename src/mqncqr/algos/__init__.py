@@ -53,12 +53,24 @@ SPLIT_MQN_CQR = ((1.0, 2), (1.0, 4), (20.0, 8))
 # MQN-CQR on one device +16-20% on Risky PointMass (0.42 matmul GFLOP per update), +12% on
 # two-paths (1.55); but at hopper sizes -23% with the `paper` penalty (22.8), -24% and -29%
 # with the `cql` penalty's by-fraction loop, and -11% on 8 devices. So: small updates only
+# SAC (the `cql` algorithm without its penalty, 0.58 GFLOP at hopper sizes) on a Zen 4:
+# +7% and +9% over 3 rounds each (docs/results/ab_xla_no_ynn_reduce_sac_zen4*.json); CQL
+# with its penalty was not measured, so it keeps XLA's defaults
 YNN_DOTS_ONLY = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
 YNN_DOTS_ONLY_BELOW_GFLOP = 2.0
 
 
+def _small_on_one_device(devices: int, gflop: Callable[[], float]) -> bool:
+    return devices == 1 and gflop() < YNN_DOTS_ONLY_BELOW_GFLOP
+
+
 def _mqn_cqr_cpu_options(config, devices: int, gflop: Callable[[], float]) -> dict:
-    small = devices == 1 and config.penalty != "cql" and gflop() < YNN_DOTS_ONLY_BELOW_GFLOP
+    small = config.penalty != "cql" and _small_on_one_device(devices, gflop)
+    return YNN_DOTS_ONLY if small else {}
+
+
+def _sac_cpu_options(config, devices: int, gflop: Callable[[], float]) -> dict:
+    small = not config.cql_penalty and _small_on_one_device(devices, gflop)
     return YNN_DOTS_ONLY if small else {}
 
 
@@ -77,6 +89,7 @@ ALGORITHMS = {
     "cql": Algorithm(
         "cql", cql.CQLConfig, cql.init, cql.update, common.deterministic_action,
         description="SAC with twin scalar Q networks and the CQL(H) penalty (risk-neutral)",
+        cpu_compiler_options=_sac_cpu_options,
     ),
     "oraac": Algorithm(
         "oraac", oraac.ORAACConfig, oraac.init, oraac.update, oraac.act, oraac.quantiles,

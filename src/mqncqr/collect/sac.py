@@ -22,11 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from mqncqr.algos import cql
+from mqncqr.algos import cql, get_algorithm
 from mqncqr.data.dataset import Batch
 from mqncqr.io import write_bytes_atomic, write_json_atomic
 from mqncqr.networks import TanhGaussianActor, tanh_gaussian_sample
-from mqncqr.train import _StopOnSigint
+from mqncqr.train import _StopOnSigint, compiler_options
 from mqncqr.validation import FieldError, check_fields
 
 
@@ -194,7 +194,7 @@ class ReplayBuffer:
         assert self.size == n
 
 
-def _update_block(config, n: int):
+def _update_block(config, n: int, options: dict):
     def block(state, data, size, key):
         def body(state, k):
             index_key, update_key = jax.random.split(k)
@@ -204,7 +204,7 @@ def _update_block(config, n: int):
         state, metrics = jax.lax.scan(body, state, jax.random.split(key, n))
         return state, jax.tree.map(jnp.mean, metrics)
 
-    return jax.jit(block)
+    return jax.jit(block, compiler_options=options or None)  # the offline trainer's options
 
 
 def policy_functions(act_dim: int, hidden: int):
@@ -284,7 +284,8 @@ def train_sac(config: SACConfig, work: str | Path, progress: bool = True, stop=N
     if (work / "state.msgpack").is_file():
         state, loop = _restore(work, state, buffer)
     _, sample, greedy = policy_functions(act_dim, config.hidden)
-    block = _update_block(update_config, config.update_block)
+    block = _update_block(update_config, config.update_block, compiler_options(
+        get_algorithm("cql"), update_config, 1, obs_dim, act_dim))
     bar = None
     if progress:
         from tqdm.auto import tqdm
