@@ -191,3 +191,31 @@ def test_every_flag_collect_names_in_its_errors_is_one_of_its_flags(capsys):
     for field, flag in COLLECT_FLAGS.items():
         assert field in fields, field
         assert flag in usage.split(), flag
+
+
+def test_the_sac_trainer_compiles_with_the_offline_trainers_cpu_options():
+    """collect's SAC block takes `train.compiler_options` for its config: at hopper sizes on
+    one CPU device YNNPACK's dots only, which leave the reductions out of its fusions."""
+    import dataclasses
+
+    import jax
+    from conftest import optimised_compiles
+
+    from mqncqr import algos
+    from mqncqr.algos import cql
+    from mqncqr.bench import random_data
+    from mqncqr.collect import sac as collect_sac
+    from mqncqr.train import compiler_options
+
+    algo = algos.get_algorithm("cql")
+    config = dataclasses.replace(algo.default_config(), cql_penalty=False, q_layers=2)
+    assert compiler_options(algo, config, 1, 11, 3) == algos.YNN_DOTS_ONLY
+    state = cql.init(config, 11, 3, jax.random.PRNGKey(0))
+    data = random_data(1000, 11, 3)
+    fusions = {}
+    with optimised_compiles():
+        for label, options in (("default", {}), ("dots only", algos.YNN_DOTS_ONLY)):
+            block = collect_sac._update_block(config, 2, options)
+            text = block.lower(state, data, 1000, jax.random.PRNGKey(1)).compile().as_text()
+            fusions[label] = text.count("__ynn_fusion")
+    assert fusions["dots only"] < fusions["default"]
