@@ -470,7 +470,7 @@ def test_chunked_recomputed_penalty_equals_the_direct_one(overrides):
     assert z1.shape == (2, BATCH, 6)
     np.testing.assert_allclose(z3, z1, rtol=1e-5, atol=1e-6)
     for a, b in zip(g1, g3, strict=True):  # a leaf's small entries are sums that cancel
-        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * max(1.0, np.abs(a).max()))
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6 * max(1.0, np.abs(a).max()))
 
 
 def _penalty_reading(config, state, obs, ood):

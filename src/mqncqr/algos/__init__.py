@@ -52,10 +52,10 @@ SPLIT_MQN_CQR = ((1.0, 2), (1.0, 4), (20.0, 8))
 # processes (docs/results/ab_xla_no_ynn_reduce_*.json, ab_commit_ynn_dots_only_*.json):
 # MQN-CQR on one device +16-20% on Risky PointMass (0.42 matmul GFLOP per update), +12% on
 # two-paths (1.55); but at hopper sizes -23% with the `paper` penalty (22.8), -24% and -29%
-# with the `cql` penalty's by-fraction loop, and -11% on 8 devices. So: small updates only
-# SAC (the `cql` algorithm without its penalty, 0.58 GFLOP at hopper sizes) on a Zen 4:
-# +7% and +9% over 3 rounds each (docs/results/ab_xla_no_ynn_reduce_sac_zen4*.json); CQL
-# with its penalty was not measured, so it keeps XLA's defaults
+# with the `cql` penalty's by-fraction loop, and -11% on 8 devices. SAC (the `cql` algorithm
+# without its penalty, 0.58 GFLOP at hopper sizes) on a Zen 4: +7% and +9% over 3 rounds
+# each (docs/results/ab_xla_no_ynn_reduce_sac_zen4*.json); CQL with its penalty was not
+# measured. So: small one-device updates only, and neither `cql` penalty
 YNN_DOTS_ONLY = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
 YNN_DOTS_ONLY_BELOW_GFLOP = 2.0
 
