@@ -27,8 +27,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from mqncqr.collect.pipeline import collect
 from mqncqr.collect.sac import SACConfig
 from mqncqr.data.formats import check_arrays, episode_returns, read_hdf5_arrays, save_hdf5

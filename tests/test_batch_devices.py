@@ -239,7 +239,7 @@ def test_cli_auto_records_what_it_chose(tmp_path, capsys, monkeypatch):
              "--no-progress", *TINY_FLAGS]
     code, printed, err = run_cli([*flags, "--out", str(out)], capsys)  # the default: auto
     assert code == 0, err
-    assert "updates/s)" in printed and "split across" not in printed
+    assert ("updates/s)" in printed or "s/update)" in printed) and "split across" not in printed
     saved = json.loads((out / "config.json").read_text())
     assert saved["run"]["batch_devices"] == "auto"
     assert saved["jax"]["batch_devices"] == 1  # the tiny update is below the size that gains

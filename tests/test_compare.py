@@ -26,6 +26,7 @@ def tiny_compare(tmp_path_factory):
 def test_compare_writes_both_result_files_with_one_row_per_algorithm(tiny_compare):
     out, results, log = tiny_compare
     assert len(log) == 4 and all("training" in line for line in log)
+    assert all("(seeds 0 1 in one program)" in line for line in log)
     saved = json.loads((out / "results.json").read_text())
     assert [row["algo"] for row in saved["rows"]] == ["bc", "cql"]
     for row in saved["rows"]:
@@ -45,7 +46,8 @@ def test_compare_writes_both_result_files_with_one_row_per_algorithm(tiny_compar
     md = (out / "results.md").read_text()
     table = [line for line in md.splitlines() if line.startswith("| bc |")
              or line.startswith("| cql |")]
-    assert len(table) == 2 + 4  # summary rows, then one row per run
+    assert len(table) == 2  # one summary row per algorithm
+    assert sum(line.startswith("| two-paths | ") for line in md.splitlines()) == 4  # the runs
     assert (out / "learning_curves.png").stat().st_size > 1000
 
 
@@ -66,16 +68,19 @@ def test_compare_resumes_an_interrupted_run_and_restarts_one_that_saved_nothing(
     import shutil
 
     shutil.copytree(out / "runs", tmp_path / "runs")
-    (tmp_path / "runs" / "bc-seed0" / "summary.json").unlink()  # as if stopped near the end
-    early = tmp_path / "runs" / "bc-seed1"
-    shutil.rmtree(early / "checkpoints")  # as if killed before its first checkpoint
-    (early / "summary.json").unlink()
+    for seed in (0, 1):  # the seeds trained together, stopped together near the end
+        (tmp_path / "runs" / f"bc-seed{seed}" / "summary.json").unlink()
+    for seed in (0, 1):  # as if killed before their first checkpoint
+        early = tmp_path / "runs" / f"cql-seed{seed}"
+        shutil.rmtree(early / "checkpoints")
+        (early / "summary.json").unlink()
     log = []
-    again = compare(["bc"], "two-paths", "cvar:0.1", [0, 1], STEPS, tmp_path, progress=False,
-                    log=log.append)
-    assert "resuming" in log[0] and "training" in log[1]
+    again = compare(["bc", "cql"], "two-paths", "cvar:0.1", [0, 1], STEPS, tmp_path,
+                    progress=False, log=log.append)
+    assert all("resuming" in line for line in log[:2])
+    assert all("training" in line for line in log[2:])
     # both reproduce the first compare exactly: the same seeds give the same numbers
-    assert again["rows"][0] == results["rows"][0]
+    assert again["rows"] == results["rows"]
 
 
 def test_compare_refuses_a_directory_made_with_other_settings(tiny_compare):

@@ -157,3 +157,31 @@ def test_evaluate_errors_are_one_line(tmp_path, capsys):
     (broken / "checkpoints" / "last.msgpack").write_bytes(b"\\x00")
     assert main(["evaluate", str(broken)]) == 2
     assert "malformed" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("rate,text", [(0.48, "2.1 s/update"), (1.0, "1.0 updates/s"),
+                                       (9.96, "10.0 updates/s"), (19.4, "19 updates/s"),
+                                       (0.0, "no updates yet")])
+def test_rates_below_one_update_per_second_read_as_seconds_per_update(rate, text):
+    from mqncqr.train import format_rate
+
+    assert format_rate(rate) == text
+
+
+@pytest.mark.parametrize("seconds,text", [(42, "42 s"), (600, "10 min"), (7200, "2.0 h"),
+                                          (14 * 86400, "14.0 days")])
+def test_durations_read_in_the_unit_that_fits(seconds, text):
+    from mqncqr.train import format_duration
+
+    assert format_duration(seconds) == text
+
+
+def test_the_run_announces_its_duration_once_it_is_more_than_a_minute(capsys):
+    from mqncqr.train import RunArgs, _announce_duration
+
+    run = RunArgs(steps=20_000)
+    _announce_duration(run, [(100.0, 250), (110.0, 500)], None)  # 25 updates/s
+    err = capsys.readouterr().err
+    assert "25 updates/s: the remaining 19500 updates take about 13 min" in err
+    _announce_duration(RunArgs(steps=1000), [(100.0, 250), (101.0, 500)], None)  # 20 s left
+    assert capsys.readouterr().err == ""

@@ -116,7 +116,7 @@ def _fail(message: str) -> int:
 
 def cmd_train(argv: list[str]) -> int:
     from mqncqr.algos import get_algorithm
-    from mqncqr.algos.presets import PRESETS, apply_presets
+    from mqncqr.algos.presets import PRESETS, apply_presets, run_presets
     from mqncqr.tasks import get_task, is_builtin
     from mqncqr.train import RunArgs, check_run_dir, request_cpu_devices, train, train_seeds
 
@@ -137,7 +137,8 @@ def cmd_train(argv: list[str]) -> int:
     if "--risk" not in argv and hasattr(config, "risk") and not any(
             "risk" in PRESETS.get(name, {}) for name in known.preset):
         config = dataclasses.replace(config, risk="cvar:0.1")  # the front door is risk-averse
-    run_defaults = RunArgs(**dict(task.run_overrides, algo=algo.name, dataset=task.name,
+    run_defaults = RunArgs(**dict(task.run_overrides, **run_presets(known.preset),
+                                  algo=algo.name, dataset=task.name,
                                   preset=tuple(known.preset), env=known.env,
                                   stochastic=known.stochastic))
 
@@ -161,6 +162,10 @@ def cmd_train(argv: list[str]) -> int:
     if ignored and not is_builtin(task.name):  # a file is what it is: say so, not ignore
         raise CliError(f"{' and '.join(ignored)} apply to the built-in datasets, which are "
                        f"generated; {task.name} is a dataset file")
+    if not is_builtin(task.name) and "mujoco-cpu" not in run.preset:
+        print("mqncqr: note: at the paper's sizes an update takes about a second on a CPU; "
+              "--preset mujoco-cpu is the CPU-scale protocol (docs/stochastic_mujoco.md)",
+              file=sys.stderr)
     dataset = task.make_dataset(run.dataset_size or task.default_size, run.dataset_seed)
     request_cpu_devices(_cpu_devices(run.batch_devices, algo, config, dataset))  # JAX unstarted
     risk = getattr(config, "risk", "neutral").replace(":", "")
@@ -207,19 +212,22 @@ def _figures(out: Path) -> list[Path]:
 
 
 def _print_summary(algo, config, run, summary, out) -> None:
+    from mqncqr.train import format_rate
+
     final = summary["final"]
     split = summary.get("batch_devices", 1)
     print(f"{algo.name} on {run.dataset} ({config.risk if hasattr(config, 'risk') else ''}), "
           f"{run.steps} updates in {summary['train_time_s']:.1f} s "
-          f"({summary['updates_per_s']:.0f} updates/s"
+          f"({format_rate(summary['updates_per_s'])}"
           + (f", each minibatch split across {split} devices)" if split > 1 else ")"))
     print(f"  {final['episodes']} episodes: mean {final['mean_return']:.3f}, "
           f"worst-0.1 {final['worst_0.1_return']:.3f}, "
           f"violation ratio {final['violation_ratio']:.3f}")
     best = summary.get("best") or {}
     if best.get("step") is not None:
-        print(f"  best evaluation during training: worst-0.1 {best['worst_0.1_return']:.3f} at "
-              f"step {best['step']} (checkpoints/best.msgpack)")
+        print(f"  best evaluation during training: worst-0.1 {best['worst_0.1_return']:.3f} "
+              f"over {run.eval_episodes} episodes at step {best['step']} "
+              "(checkpoints/best.msgpack)")
     for picture in _figures(out):
         print(f"  figure: {picture}")
     print(f"  run directory: {out}")
@@ -269,7 +277,7 @@ def _resume(argv: list[str]) -> int:
 
 
 def cmd_presets(argv: list[str]) -> int:
-    from mqncqr.algos.presets import PRESETS
+    from mqncqr.algos.presets import PRESETS, RUN_PRESETS, SHARED
 
     if argv in (["-h"], ["--help"]):
         print("usage: mqncqr presets\n\nEvery named preset and the fields it sets "
@@ -278,7 +286,11 @@ def cmd_presets(argv: list[str]) -> int:
     if argv:
         raise CliError("`mqncqr presets` takes no arguments")
     for name, overrides in PRESETS.items():
-        print(f"{name:32s} " + ", ".join(f"{k}={v}" for k, v in overrides.items()))
+        runs = ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in RUN_PRESETS.get(name,
+                                                                                  {}).items())
+        print(f"{name:32s} " + ", ".join(f"{k}={v}" for k, v in overrides.items())
+              + (f"; runs: {runs}" if runs else "")
+              + ("; each algorithm takes the fields it has" if name in SHARED else ""))
     return 0
 
 
@@ -397,18 +409,36 @@ def cmd_plot(argv: list[str]) -> int:
 
 
 def cmd_compare(argv: list[str]) -> int:
-    from mqncqr.algos import ALGORITHMS, ALIASES, get_algorithm
-    from mqncqr.compare import compare, results_markdown
+    from mqncqr.algos import ALGORITHMS, get_algorithm
+    from mqncqr.compare import cli_study, results_markdown, run_study
+    from mqncqr.study import load_study
     from mqncqr.train import RunArgs, request_cpu_devices
 
     parser = _Parser(
         prog="mqncqr compare",
-        description="Train every algorithm on every seed with the same data, steps and "
-        "evaluation (finished runs are skipped, interrupted ones resume), then write "
-        "DIR/results.md, DIR/results.json and DIR/learning_curves.png.")
-    parser.add_argument("--algos", nargs="+", required=True,
+        description="Train every algorithm on every seed (and every dataset of a --study "
+        "file) with the same data, steps and evaluation, the seeds of one algorithm in one "
+        "vmapped program (finished runs are skipped, interrupted ones resume), then write "
+        "OUT/results.md, OUT/results.json and the learning curves.")
+    parser.add_argument("--study", help="a study file (TOML or JSON: datasets x algorithms x "
+                        "seeds x overrides; see studies/); replaces the flags below but --out "
+                        "and --only")
+    parser.add_argument("--only", nargs="+", default=(), metavar="DATASET[/LABEL]",
+                        help="with --study: train and tabulate only these datasets or cells")
+    parser.add_argument("--algos", nargs="+",
                         help=f"algorithms ({', '.join(ALGORITHMS)}; alias codac)")
-    parser.add_argument("--dataset", default=RunArgs.dataset, help="built-in dataset name")
+    parser.add_argument("--dataset", default=RunArgs.dataset,
+                        help="built-in dataset name, a D4RL-format or project HDF5 file, or "
+                        "minari:ID (as `mqncqr train --dataset`)")
+    parser.add_argument("--env", help="evaluation env of a dataset file (as `mqncqr train`)")
+    parser.add_argument("--stochastic", help="its risky wrapper: official, paper or none")
+    parser.add_argument("--preset", nargs="+", default=(), metavar="[ALGO=]NAME",
+                        help="presets, for every algorithm or for ALGO only (see `mqncqr "
+                        "presets`)")
+    parser.add_argument("--set", nargs="+", default=(), dest="assignments",
+                        metavar="[ALGO.]FIELD=VALUE",
+                        help="config field overrides (no ALGO: every algorithm that has the "
+                        "field; run.FIELD: a run setting such as run.eval_episodes=20)")
     parser.add_argument("--risk", default="cvar:0.1",
                         help="risk measure for the algorithms that have one (default cvar:0.1)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2],
@@ -417,18 +447,34 @@ def cmd_compare(argv: list[str]) -> int:
     parser.add_argument("--out", required=True, help="folder for the runs and the results")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
-    known = [get_algorithm(n) for n in args.algos if n.lower() in ALGORITHMS
-             or n.lower() in ALIASES]  # compare() names the rest
-    if any(algo.split_batch for algo in known):  # the runs' auto, before JAX starts: 2, the
-        request_cpu_devices(2)  # count measured not to slow the runs that use one device
-    results = compare(args.algos, args.dataset, args.risk, args.seeds, args.steps, args.out,
-                      progress=not args.no_progress, log=lambda m: print(m, flush=True),
-                      command=" ".join(["mqncqr", "compare", *argv]))
+    if args.study:
+        given = [flag for flag, value in (("--algos", args.algos), ("--preset", args.preset),
+                                          ("--set", args.assignments), ("--env", args.env),
+                                          ("--stochastic", args.stochastic)) if value]
+        given += [f for f in ("--dataset", "--risk", "--seeds", "--steps")
+                  if any(a == f or a.startswith(f + "=") for a in argv)]
+        if given:
+            raise CliError(f"--study {args.study} defines the study; {', '.join(given)} "
+                           "cannot be given with it (edit the file, or use --only)")
+        study = load_study(args.study)
+    else:
+        if args.only:
+            raise CliError("--only selects datasets of a --study file")
+        if not args.algos:
+            raise CliError("mqncqr compare: give --algos ALGO ... or --study FILE (see "
+                           "mqncqr compare --help)")
+        study = cli_study(args.algos, args.dataset, args.risk, args.seeds, args.steps,
+                          args.env, args.stochastic, args.preset, args.assignments)
+    if any(get_algorithm(e.algo).split_batch for e in study.entries):  # the runs' auto,
+        request_cpu_devices(2)  # before JAX starts: 2, measured not to slow the 1-device runs
+    results = run_study(study, args.out, progress=not args.no_progress,
+                        log=lambda m: print(m, flush=True),
+                        command=" ".join(["mqncqr", "compare", *argv]), only=tuple(args.only))
     print(results_markdown(results), end="")
     for name in ("results.md", "results.json"):
         print(f"wrote {Path(args.out) / name}")
-    if results.get("figure"):
-        print(f"wrote {results['figure']}")
+    for figure in results.get("figures", []):
+        print(f"wrote {figure}")
     return 0
 
 

@@ -1,9 +1,11 @@
-"""`mqncqr compare`: every algorithm on every seed, same data and evaluation, one table.
+"""`mqncqr compare`: a study (`mqncqr.study`) trained and tabulated.
 
-The only thing that differs between two rows is the algorithm: each run gets the task's
-defaults for the fields its config has (widths, batch, learning rates...), the same
-dataset, seeds, step count and evaluation episodes. Runs live in DIR/runs/ALGO-seedS;
-finished ones are skipped, interrupted ones resume from their last checkpoint.
+Within one dataset the only thing that differs between two rows is the entry (algorithm,
+presets, overrides): each run gets the task's defaults for the fields its config has, the
+same data, seeds, step count and evaluation episodes. The seeds of one (dataset, entry) train
+together in one vmapped program (`train.train_seeds`). Runs live in OUT/runs/LABEL-seedS
+(a study file's: OUT/runs/DATASET/LABEL-seedS); finished ones are skipped, interrupted ones
+resume from their last checkpoint, and a directory made with other settings is refused.
 """
 
 from __future__ import annotations
@@ -18,12 +20,21 @@ import numpy as np
 
 from mqncqr.algos import get_algorithm
 from mqncqr.io import read_json, write_bytes_atomic, write_json_atomic
-from mqncqr.risk import RiskMeasure
+from mqncqr.study import (
+    DatasetSpec,
+    Study,
+    StudyError,
+    build_entry,
+    check_study,
+    coerce_field,
+    entry_presets,
+    parse_assignment,
+)
 from mqncqr.tasks import get_task
-from mqncqr.train import RunArgs, TrainingInterrupted, train
+from mqncqr.train import RunArgs, TrainingInterrupted, train_seeds
 
 METRICS = ("mean_return", "worst_0.1_return", "normalized_mean", "normalized_worst_0.1",
-           "violation_ratio")
+           "violation_ratio", "mean_velocity", "mean_abs_angle")
 # files a run writes before its first checkpoint: such a run can restart from scratch
 _EARLY_FILES = {"config.json", "progress.csv", "eval.csv", "tb", "checkpoints"}
 
@@ -35,39 +46,123 @@ class PlannedRun:
     config: object
     run: RunArgs
     path: Path
+    label: str = ""
+    dataset: str | None = None  # the study's name of the dataset (None: the only one)
+    task: object = dataclasses.field(default=None, compare=False, repr=False)
+
+    @property
+    def group(self) -> tuple:
+        """Runs of one group differ only in their seed: they train in one vmapped program."""
+        return (self.dataset, self.label)
+
+
+def cli_study(algos, dataset: str, risk: str, seeds, steps: int | None, env=None,
+              stochastic=None, presets=(), assignments=()) -> Study:
+    """The study of `mqncqr compare`'s flags: one dataset, one entry per algorithm.
+
+    presets: NAME (every algorithm) or ALGO=NAME; assignments: `--set [ALGO.|run.]FIELD=VALUE`
+    (no scope: every algorithm whose config has the field)."""
+    from mqncqr.algos import get_algorithm
+    from mqncqr.train import RunArgs
+
+    if not algos:
+        raise StudyError("--algos needs at least one algorithm")
+    names = []
+    for a in algos:
+        try:
+            names.append(get_algorithm(a).name)
+        except ValueError as err:
+            raise StudyError(f"--algos: {err}") from None
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise StudyError(f"--algos repeats {repeated}")
+    common, own = [], {n: [] for n in names}
+    for text in presets:
+        algo, _, name = text.rpartition("=")
+        if not algo:
+            common.append(name)
+            continue
+        key = get_algorithm(algo).name if algo.lower() != "run" else algo
+        if key not in own:
+            raise StudyError(f"--preset {text}: {algo} is not among --algos {names}")
+        own[key].append(name)
+    sets, run = {n: {} for n in names}, {}
+    for text in assignments:
+        scope, field, value = parse_assignment(text, "--set")
+        if scope == "run":
+            run[field] = coerce_field(RunArgs, field, value, f"--set {text}")
+            continue
+        targets = [get_algorithm(scope).name] if scope else [
+            n for n in names if field in {f.name for f in dataclasses.fields(
+                get_algorithm(n).config_cls)}]
+        if scope and targets[0] not in sets:
+            raise StudyError(f"--set {text}: {scope} is not among --algos {names}")
+        if not targets:
+            raise StudyError(f"--set {text}: none of {names} has a field {field!r}")
+        for n in targets:
+            sets[n][field] = value
+    entries = tuple(build_entry(n, None, tuple(common) + tuple(own[n]), sets[n],
+                                f"--algos {n}") for n in names)
+    return check_study(Study((DatasetSpec(None, dataset, env, stochastic),), entries,
+                             tuple(seeds), risk, steps, tuple(common), tuple(run.items())))
 
 
 def plan(algos, dataset: str, risk: str, seeds, steps: int | None, out,
          progress: bool = True) -> list[PlannedRun]:
-    """Validate everything up front and return the runs, algorithm-major."""
-    if not algos:
-        raise ValueError("--algos needs at least one algorithm")
-    if not seeds:
-        raise ValueError("--seeds needs at least one seed")
-    names = [get_algorithm(a).name for a in algos]
-    for label, values in (("--algos", names), ("--seeds", list(seeds))):
-        repeated = sorted({v for v in values if values.count(v) > 1})
-        if repeated:
-            raise ValueError(f"{label} repeats {repeated}")
-    RiskMeasure.parse(risk)
-    task = get_task(dataset)
+    """The runs of `mqncqr compare --algos ... --dataset ...` (see `plan_study`)."""
+    return plan_study(cli_study(algos, dataset, risk, seeds, steps), out, progress)
+
+
+def plan_study(study: Study, out, progress: bool = True, only=()) -> list[PlannedRun]:
+    """Validate everything up front and return the runs, dataset-major then entry-major.
+
+    Each run's config: the algorithm's defaults, the dataset's task defaults, the study's
+    risk, the entry's presets, then its field overrides (as `mqncqr train` orders them).
+    `only`: dataset names or DATASET/LABEL pairs to keep (the rest are not run)."""
+    from mqncqr.algos.presets import PRESETS, apply_presets, run_presets
+
     runs = []
-    for name in names:
-        algo = get_algorithm(name)
-        config = task.configure(algo.default_config())
-        if hasattr(config, "risk"):
-            config = dataclasses.replace(config, risk=risk)
-        config.validate()
-        for seed in seeds:
-            overrides = dict(task.run_overrides, algo=name, dataset=task.name, seed=int(seed),
-                             progress=progress)
-            if steps is not None:
-                overrides["steps"] = steps
-            run = RunArgs(**overrides)
-            run.validate()
-            path = Path(out) / "runs" / f"{name}-seed{seed}"
-            runs.append(PlannedRun(name, int(seed), config, dataclasses.replace(
-                run, out=str(path)), path))
+    for spec in study.datasets:
+        where = f"{study.source}: dataset {spec.name or spec.path!r}"
+        if only and spec.name not in only and not any(o.startswith(f"{spec.name}/")
+                                                      for o in only):
+            continue  # not selected: its file need not exist yet
+        try:
+            task = get_task(spec.path, spec.env, spec.stochastic)
+        except ValueError as err:
+            raise StudyError(f"{where}: {err}" if spec.name else str(err)) from None
+        for entry in study.entries:
+            if only and spec.name not in only and f"{spec.name}/{entry.label}" not in only:
+                continue
+            algo = get_algorithm(entry.algo)
+            config = task.configure(algo.default_config())
+            presets = entry_presets(entry, spec)
+            if hasattr(config, "risk") and not any("risk" in PRESETS.get(p, {})
+                                                   for p in presets):
+                config = dataclasses.replace(config, risk=study.risk)
+            try:
+                config = apply_presets(config, presets)
+                config = dataclasses.replace(config, **dict(entry.overrides))
+                config.validate()
+            except ValueError as err:
+                raise StudyError(f"{where}, {entry.label}: {err}") from None
+            folder = Path(out) / "runs" / (spec.name or "")
+            for seed in study.seeds:
+                overrides = dict({**dict(task.run_overrides), **run_presets(presets),
+                                  **dict(study.run)}, algo=entry.algo,
+                                 dataset=task.name, env=spec.env, stochastic=spec.stochastic,
+                                 seed=int(seed), progress=progress,
+                                 preset=presets)
+                if study.steps is not None:
+                    overrides["steps"] = study.steps
+                run = RunArgs(**overrides)
+                run.validate()
+                path = folder / f"{entry.label}-seed{seed}"
+                runs.append(PlannedRun(entry.algo, int(seed), config, dataclasses.replace(
+                    run, out=str(path)), path, entry.label, spec.name, task))
+    if only and not runs:
+        raise StudyError(f"--only {' '.join(only)}: matches no dataset or DATASET/LABEL of "
+                         f"{study.source}")
     return runs
 
 
@@ -77,10 +172,12 @@ def _saved_matches(planned: PlannedRun) -> str | None:
     if saved.get("algo") != planned.algo:
         return f"algorithm {saved.get('algo')!r}"
     if saved.get("config") != json.loads(json.dumps(dataclasses.asdict(planned.config))):
-        return "hyperparameters"
+        differ = sorted(k for k, v in json.loads(json.dumps(dataclasses.asdict(
+            planned.config))).items() if saved.get("config", {}).get(k) != v)
+        return f"hyperparameters ({', '.join(differ) or 'fields'})"
     wanted = dataclasses.asdict(planned.run)
     for key in ("dataset", "seed", "dataset_size", "dataset_seed", "eval_every",
-                "eval_episodes", "final_episodes"):
+                "eval_episodes", "final_episodes", "env", "stochastic"):
         if saved.get("run", {}).get(key) != wanted[key]:
             return f"{key} {saved.get('run', {}).get(key)!r}"
     return None
@@ -111,42 +208,95 @@ def status(planned: PlannedRun) -> str:
     raise ValueError(f"{path} has unexpected files; move it away")
 
 
+def _check_study_dir(study: Study, out: Path) -> None:
+    """Refuse a study directory whose recorded settings differ; record them if new."""
+    record = out / "study.json"
+    settings = json.loads(json.dumps(study.settings()))
+    if record.is_file():
+        saved = read_json(record)
+        differ = sorted(k for k in settings if saved.get(k) != settings[k])
+        if differ:
+            raise ValueError(f"{out} was made by a study with other settings ("
+                             + ", ".join(f"{k} {json.dumps(saved.get(k))} here, "
+                                         f"{json.dumps(settings[k])} now" for k in differ)
+                             + "); use another --out")
+
+
+def _groups(runs: list[PlannedRun], states: list[str], vmap_seeds: bool):
+    """Runs to train together: the seeds of one (dataset, entry) in the same state."""
+    groups = {}
+    for planned, state in zip(runs, states, strict=True):
+        if state == "done":
+            continue
+        key = (planned.group, state) if vmap_seeds else (planned.group, state, planned.seed)
+        groups.setdefault(key, []).append(planned)
+    return [(key[1], members) for key, members in groups.items()]
+
+
 def compare(algos, dataset: str, risk: str, seeds, steps: int | None, out,
             progress: bool = True, log: Callable[[str], None] = print,
             command: str | None = None) -> dict:
-    """Train what is missing, then write DIR/results.json, results.md, learning_curves.png."""
+    """`mqncqr compare --algos ... --dataset ...`: see `run_study`."""
+    return run_study(cli_study(algos, dataset, risk, seeds, steps), out, progress, log,
+                     command)
+
+
+def run_study(study: Study, out, progress: bool = True, log: Callable[[str], None] = print,
+              command: str | None = None, only=()) -> dict:
+    """Train what is missing (the seeds of one dataset and entry in one vmapped program),
+    then write OUT/results.json, results.md and the learning curves (one figure per
+    dataset)."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file; compare writes a folder of runs there")
-    runs = plan(algos, dataset, risk, seeds, steps, out, progress)
+    runs = plan_study(study, out, progress, only)
     states = [status(p) for p in runs]  # every directory checked before any training
-    task = get_task(dataset)
-    data = None
-    for i, (planned, state) in enumerate(zip(runs, states, strict=True)):
-        where = f"[{i + 1}/{len(runs)}] {planned.algo} seed {planned.seed}"
+    _check_study_dir(study, out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "study.json", dict(json.loads(json.dumps(study.settings())),
+                                               source=study.source))
+    index = {id(p): i for i, p in enumerate(runs)}
+    for planned, state in zip(runs, states, strict=True):
         if state == "done":
-            log(f"{where}: finished earlier, skipped")
-            continue
-        log(f"{where}: {'resuming' if state == 'resume' else 'training'} -> {planned.path}")
-        if data is None:
-            data = task.make_dataset(planned.run.dataset_size or task.default_size,
-                                     planned.run.dataset_seed)
+            log(f"[{index[id(planned)] + 1}/{len(runs)}] {_name(planned)}: finished earlier, "
+                "skipped")
+    data = {}
+    for state, members in _groups(runs, states, study.vmap_seeds):
+        first = members[0]
+        spec = next(d for d in study.datasets if d.name == first.dataset)
+        together = (f" (seeds {' '.join(str(p.seed) for p in members)} in one program)"
+                    if len(members) > 1 else "")
+        for p in members:
+            log(f"[{index[id(p)] + 1}/{len(runs)}] {_name(p)}: "
+                f"{'resuming' if state == 'resume' else 'training'} -> {p.path}{together}")
+        task = first.task
+        if spec.name not in data:
+            data = {spec.name: task.make_dataset(first.run.dataset_size or task.default_size,
+                                                 first.run.dataset_seed)}  # one at a time
         try:
-            train(get_algorithm(planned.algo), planned.config, planned.run, data, task,
-                  planned.path, resume=state == "resume")
+            train_seeds(get_algorithm(first.algo), first.config, [p.run for p in members],
+                        data[spec.name], task, [p.path for p in members],
+                        resume=state == "resume")
         except TrainingInterrupted as err:
             raise TrainingInterrupted(
-                f"{where}: {str(err).split(';')[0]}; run the same `mqncqr compare` command "
-                "again to continue (finished runs are skipped, this one resumes)") from None
-    results = summarize(runs, risk, dataset)
+                f"{_name(first)}: {str(err).split(';')[0]}; run the same `mqncqr compare` "
+                "command again to continue (finished runs are skipped, this one "
+                "resumes)") from None
+    results = summarize(runs, study)
     if command:
         results = {"command": command, **results}
     write_json_atomic(out / "results.json", results)
     write_bytes_atomic(out / "results.md", results_markdown(results).encode())
-    figure = _learning_curves(runs, out)
-    if figure is not None:
-        results["figure"] = str(figure)
+    figures = _learning_curves(runs, out)
+    if figures:
+        results["figure"] = str(figures[0])
+        results["figures"] = [str(f) for f in figures]
     return results
+
+
+def _name(planned: PlannedRun) -> str:
+    where = f"{planned.dataset} " if planned.dataset else ""
+    return f"{where}{planned.label or planned.algo} seed {planned.seed}"
 
 
 def _mean_std(values) -> dict | None:
@@ -158,58 +308,96 @@ def _mean_std(values) -> dict | None:
     return {"mean": float(values.mean()), "std": std}
 
 
-def summarize(runs: list[PlannedRun], risk: str, dataset: str) -> dict:
-    """SPEC 7 results: one row per algorithm, mean and std over its seeds."""
+def summarize(runs: list[PlannedRun], study: Study) -> dict:
+    """SPEC 7 / 9 results: one row per (dataset, entry), mean and std over its seeds."""
     rows, per_run = [], []
-    for name in dict.fromkeys(p.algo for p in runs):
-        group = [p for p in runs if p.algo == name]
-        finals = []
-        for p in group:
+    for group in dict.fromkeys(p.group for p in runs):
+        members = [p for p in runs if p.group == group]
+        first, finals = members[0], []
+        for p in members:
             summary = read_json(p.path / "summary.json")
             finals.append(summary["final"])
-            per_run.append({"algo": name, "seed": p.seed, "path": str(p.path),
-                            "risk": summary["risk"], **{k: summary["final"][k] for k in METRICS},
+            per_run.append({"dataset": p.dataset, "label": p.label, "algo": p.algo,
+                            "seed": p.seed, "path": str(p.path), "risk": summary["risk"],
+                            **{k: summary["final"].get(k) for k in METRICS},
                             "best_step": summary["best"]["step"],
                             "train_time_s": summary["train_time_s"]})
-        row = {"algo": name, "risk": getattr(group[0].config, "risk", "neutral (no risk option)"),
-               "runs": len(group), "seeds": [p.seed for p in group]}
-        row.update({k: _mean_std([f[k] for f in finals]) for k in METRICS})
+        row = {"dataset": first.dataset, "label": first.label, "algo": first.algo,
+               "risk": getattr(first.config, "risk", "neutral (no risk option)"),
+               "runs": len(members), "seeds": [p.seed for p in members]}
+        row.update({k: _mean_std([f.get(k) for f in finals]) for k in METRICS})
+        spec = next(d for d in study.datasets if d.name == first.dataset)
+        paper = dict(spec.paper).get(first.label)
+        if paper is not None:
+            row["paper"] = {"normalized_mean": paper[0], "normalized_worst_0.1": paper[1]}
         rows.append(row)
     first = runs[0].run
-    return {"dataset": dataset, "risk": risk, "steps": first.steps,
-            "final_episodes": first.final_episodes, "std": "sample standard deviation over seeds",
-            "rows": rows, "runs": per_run,
-            "configs": {p.algo: dataclasses.asdict(p.config) for p in runs}}
+    names = [d.name for d in study.datasets if any(p.dataset == d.name for p in runs)]
+    return {"dataset": first.dataset if names == [None] else names, "risk": study.risk,
+            "steps": first.steps, "final_episodes": first.final_episodes,
+            "std": "sample standard deviation over seeds", "rows": rows, "runs": per_run,
+            "configs": {(f"{p.dataset}/" if p.dataset else "") + p.label:
+                        dataclasses.asdict(p.config) for p in runs}}
 
 
 def _cell(stat: dict | None, digits: int = 2) -> str:
     return "n/a" if stat is None else f"{stat['mean']:.{digits}f} ± {stat['std']:.{digits}f}"
 
 
+def _value(value, digits: int = 2) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f}"
+
+
 def results_markdown(results: dict) -> str:
-    lines = [f"# Comparison on `{results['dataset']}` (risk `{results['risk']}`)", "",
+    datasets = results["dataset"] if isinstance(results["dataset"], list) else [None]
+    title = (f"`{results['dataset']}`" if datasets == [None]
+             else ", ".join(f"`{d}`" for d in datasets))
+    lines = [f"# Comparison on {title} (risk `{results['risk']}`)", "",
              f"{results['steps']} updates per run; final evaluation of the last policy on "
              f"{results['final_episodes']} episodes; mean ± {results['std']}.", "",
-             *([f"Made by: `{results['command']}`", ""] if results.get("command") else []),
-             "| algo | risk | runs | mean return | worst-0.1 return | normalized mean | "
-             "normalized worst-0.1 | violation ratio |",
-             "|---|---|---|---|---|---|---|---|"]
-    for row in results["rows"]:
-        lines.append(f"| {row['algo']} | {row['risk']} | {row['runs']} | "
-                     f"{_cell(row['mean_return'])} | {_cell(row['worst_0.1_return'])} | "
-                     f"{_cell(row['normalized_mean'])} | {_cell(row['normalized_worst_0.1'])} | "
-                     f"{_cell(row['violation_ratio'], 3)} |")
-    lines += ["", "## Runs", "",
-              "| algo | seed | mean return | worst-0.1 return | violation ratio | best eval step |"
-              " train time (s) |", "|---|---|---|---|---|---|---|"]
+             *([f"Made by: `{results['command']}`", ""] if results.get("command") else [])]
+    paper = any("paper" in row for row in results["rows"])
+    for dataset in datasets:
+        rows = [r for r in results["rows"] if r.get("dataset") == dataset]
+        if dataset is not None:
+            lines += [f"## {dataset}", ""]
+        lines += ["| algo | risk | runs | mean return | worst-0.1 return | normalized mean | "
+                  "normalized worst-0.1 | violation ratio | mean velocity / abs angle |"
+                  + (" paper (mean / worst-0.1) |" if paper else ""),
+                  "|---|---|---|---|---|---|---|---|---|" + ("---|" if paper else "")]
+        for row in rows:
+            motion = row.get("mean_velocity") or row.get("mean_abs_angle")
+            cited = row.get("paper")
+            lines.append(
+                f"| {row.get('label') or row['algo']} | {row['risk']} | {row['runs']} | "
+                f"{_cell(row['mean_return'])} | {_cell(row['worst_0.1_return'])} | "
+                f"{_cell(row['normalized_mean'])} | {_cell(row['normalized_worst_0.1'])} | "
+                f"{_cell(row['violation_ratio'], 3)} | {_cell(motion, 3)} |"
+                + ((f" {cited['normalized_mean']} / {cited['normalized_worst_0.1']} |"
+                    if cited else " |") if paper else ""))
+        lines.append("")
+    lines += ["## Runs", "",
+              "| dataset | algo | seed | mean return | worst-0.1 return | violation ratio | "
+              "best eval step | train time (s) |", "|---|---|---|---|---|---|---|---|"]
     for r in results["runs"]:
-        lines.append(f"| {r['algo']} | {r['seed']} | {r['mean_return']:.2f} | "
-                     f"{r['worst_0.1_return']:.2f} | {r['violation_ratio']:.3f} | "
-                     f"{r['best_step']} | {r['train_time_s']:.0f} |")
+        lines.append(f"| {r.get('dataset') or results['dataset']} | "
+                     f"{r.get('label') or r['algo']} | {r['seed']} | "
+                     f"{_value(r['mean_return'])} | {_value(r['worst_0.1_return'])} | "
+                     f"{_value(r['violation_ratio'], 3)} | {r['best_step']} | "
+                     f"{r['train_time_s']:.0f} |")
     return "\n".join(lines) + "\n"
 
 
-def _learning_curves(runs: list[PlannedRun], out: Path):
+def _learning_curves(runs: list[PlannedRun], out: Path) -> list[Path]:
+    """One figure per dataset (OUT/learning_curves.png, or OUT/DATASET/learning_curves.png)."""
     from mqncqr.plots import RunRecord, learning_curves
 
-    return learning_curves([RunRecord(p.path) for p in runs], out)
+    figures = []
+    for dataset in dict.fromkeys(p.dataset for p in runs):
+        folder = out / dataset if dataset else out
+        folder.mkdir(parents=True, exist_ok=True)
+        figure = learning_curves([RunRecord(p.path) for p in runs if p.dataset == dataset],
+                                 folder)
+        if figure is not None:
+            figures.append(figure)
+    return figures

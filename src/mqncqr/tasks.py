@@ -164,7 +164,10 @@ def _file_task(spec: str, env_id: str | None, stochastic: str | None,
             return VectorRiskyEnv(risky_task, params=params)
         return VectorRiskyEnv(risky_task, variant)
 
-    return Task(spec, make_dataset, make_env, 1000, size, reference=D4RL_REFERENCE.get(env_id))
+    # 50 episodes per evaluation during training: the best checkpoint is chosen on a worst-0.1
+    # that is a mean of 5 episodes, not the single worst of 10
+    return Task(spec, make_dataset, make_env, 1000, size, reference=D4RL_REFERENCE.get(env_id),
+                run_overrides=(("eval_episodes", 50),))
 
 
 def is_builtin(name: str) -> bool:

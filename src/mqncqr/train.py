@@ -617,6 +617,7 @@ def train_seeds(algo: Algorithm, config, runs: list[RunArgs], dataset: Transitio
     bar = None
     start = time.perf_counter()
     since_checkpoint = 0
+    chunk_ends = []  # (time, step) after each compiled call, for the duration estimate
     try:
         with _StopOnSigint() as stop:
             for host in hosts:
@@ -651,11 +652,14 @@ def train_seeds(algo: Algorithm, config, runs: list[RunArgs], dataset: Transitio
                 if evaluate_now or since_checkpoint >= run.checkpoint_every or done == run.steps:
                     checkpoint_all()
                     since_checkpoint = 0
+                chunk_ends.append((time.perf_counter(), done))
+                if len(chunk_ends) == 2:  # the first call compiled: time the second
+                    _announce_duration(run, chunk_ends, bar)
                 if bar is not None:
                     bar.update(n)
                     speed = (done - first) / (time.perf_counter() - start)
                     loss = metrics.get("critic_loss", metrics["actor_loss"])
-                    post = {"upd/s": f"{speed:.0f}", "loss": f"{float(np.mean(loss)):.3g}"}
+                    post = {"speed": format_rate(speed), "loss": f"{float(np.mean(loss)):.3g}"}
                     evals = [h.last_eval for h in hosts if h.last_eval is not None]
                     if evals:
                         post["mean"] = f"{np.mean([e['mean_return'] for e in evals]):.2f}"
@@ -670,6 +674,44 @@ def train_seeds(algo: Algorithm, config, runs: list[RunArgs], dataset: Transitio
     summaries = [host.finish(algo, config, s, policy_of(s), env, task, first, train_time)
                  for host, s in zip(hosts, finals, strict=True)]
     return finals, summaries
+
+
+def format_rate(updates_per_s: float) -> str:
+    """A rate that reads well from hours per update to thousands per second."""
+    if updates_per_s >= 10:
+        return f"{updates_per_s:.0f} updates/s"
+    if updates_per_s >= 1:
+        return f"{updates_per_s:.1f} updates/s"
+    if updates_per_s > 0:
+        return f"{1 / updates_per_s:.1f} s/update"
+    return "no updates yet"
+
+
+def format_duration(seconds: float) -> str:
+    minutes = seconds / 60
+    if minutes < 1:
+        return f"{seconds:.0f} s"
+    if minutes < 90:
+        return f"{minutes:.0f} min"
+    if minutes < 48 * 60:
+        return f"{minutes / 60:.1f} h"
+    return f"{minutes / 60 / 24:.1f} days"
+
+
+def _announce_duration(run: RunArgs, chunk_ends: list, bar) -> None:
+    """After the second compiled call (the first one compiles): how long the rest will take,
+    said once when it is more than a minute (evaluations are not counted)."""
+    (t1, s1), (t2, s2) = chunk_ends[:2]
+    rate = (s2 - s1) / max(t2 - t1, 1e-9)
+    left = (run.steps - s2) / rate
+    if left < 60:
+        return
+    text = (f"mqncqr: note: {format_rate(rate)}: the remaining {run.steps - s2} updates take "
+            f"about {format_duration(left)} (evaluations not counted)")
+    if bar is not None:
+        bar.write(text, file=sys.stderr)
+    else:
+        print(text, file=sys.stderr, flush=True)
 
 
 def _tensorboard(out: Path, purge_step: int | None = None):

@@ -5,6 +5,10 @@
   target policy, clipped CVaR weights, target entropy -3).
 * `{env}-{level}-neutral` / `{env}-{level}-cvar0.1`: SPEC 2.6, the per-task settings behind
   the paper's tables (min_z_weight, Lagrange threshold, actor lr, learned temperature).
+* `mujoco-cpu`: the study protocol for MuJoCo dataset files on a 2-core CPU (small widths,
+  N = N' = K = 8, 9 penalty actions, 25,000 updates; docs/stochastic_mujoco.md). Shared by
+  every algorithm: each takes the fields its config has, and the run settings (steps,
+  evaluations) it sets too.
 """
 
 from __future__ import annotations
@@ -44,7 +48,27 @@ def _task_presets() -> dict:
     return presets
 
 
-PRESETS = {"released": RELEASED, "released-code": RELEASED_CODE, **_task_presets()}
+# The CPU-scale protocol of the stochastic-MuJoCo study (docs/stochastic_mujoco.md, where
+# its cost is measured): one cell of 3 vmapped seeds in about 45 minutes on 2 cores.
+MUJOCO_CPU = dict(hidden=64, actor_hidden=64, n_quantiles=8, n_target_quantiles=8,
+                  n_risk_quantiles=8, num_penalty_actions=3, grid_size=2, batch_size=256,
+                  actor_lr=1e-4, vae_hidden=(256, 256), perturb_hidden=(64, 64))
+PRESETS = {"released": RELEASED, "released-code": RELEASED_CODE, **_task_presets(),
+           "mujoco-cpu": MUJOCO_CPU}
+# presets applied to the fields a config has (a protocol for every algorithm), not refused
+SHARED = {"mujoco-cpu"}
+# run settings (RunArgs fields) a preset sets besides the config's: the length of the run
+# and its evaluations (50 episodes each, so that the best checkpoint's worst-0.1 is a mean
+# of 5 episodes, not the single worst of 10)
+RUN_PRESETS = {"mujoco-cpu": dict(steps=25_000, eval_every=5_000, eval_episodes=50)}
+
+
+def run_presets(names) -> dict:
+    """The RunArgs fields the presets `names` set, later ones winning."""
+    out = {}
+    for name in names:
+        out.update(RUN_PRESETS.get(name, {}))
+    return out
 
 
 def apply_presets(config, names) -> object:
@@ -55,6 +79,8 @@ def apply_presets(config, names) -> object:
             raise ValueError(f"unknown preset {name!r}; see `mqncqr presets` "
                              f"(e.g. released, hopper-medium-cvar0.1)")
         overrides = dict(PRESETS[name])
+        if name in SHARED:
+            overrides = {k: v for k, v in overrides.items() if k in fields}
         if "risk" not in fields and overrides.get("risk") == "neutral":
             del overrides["risk"]  # a risk-neutral algorithm (cql) takes the rest of the row
         unknown = sorted(set(overrides) - fields)
