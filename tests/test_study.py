@@ -168,7 +168,9 @@ def test_a_study_trains_the_seeds_of_a_cell_together_and_tabulates_every_cell(fi
     assert "paper" not in results["rows"][1]
     md = (tmp / "out" / "results.md").read_text()
     assert "## tp" in md and "| 1.0 / 2.0 |" in md
-    assert (tmp / "out" / "tp" / "learning_curves.png").is_file()
+    for figure in ("learning_curves.png", "z_tails.png", "q_data_vs_random.png"):
+        assert (tmp / "out" / "tp" / figure).stat().st_size > 1000
+    assert len(results["figures"]) == 4  # and the crossing ratio
 
 
 def test_a_rerun_skips_and_a_study_with_other_settings_is_refused(finished_study, tmp_path):

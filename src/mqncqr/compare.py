@@ -389,15 +389,15 @@ def results_markdown(results: dict) -> str:
 
 
 def _learning_curves(runs: list[PlannedRun], out: Path) -> list[Path]:
-    """One figure per dataset (OUT/learning_curves.png, or OUT/DATASET/learning_curves.png)."""
-    from mqncqr.plots import RunRecord, learning_curves
+    """Figures per dataset (in OUT, or OUT/DATASET for a study's): the learning curves, then
+    Z_low / Z_mean / Z_high (Fig. 6) and Q of dataset vs random actions (Fig. 8)."""
+    from mqncqr.plots import RunRecord, diagnostics, learning_curves
 
     figures = []
     for dataset in dict.fromkeys(p.dataset for p in runs):
         folder = out / dataset if dataset else out
         folder.mkdir(parents=True, exist_ok=True)
-        figure = learning_curves([RunRecord(p.path) for p in runs if p.dataset == dataset],
-                                 folder)
-        if figure is not None:
-            figures.append(figure)
+        records = [RunRecord(p.path) for p in runs if p.dataset == dataset]
+        figure = learning_curves(records, folder)
+        figures += ([figure] if figure is not None else []) + diagnostics(records, folder)
     return figures

@@ -165,6 +165,21 @@ def diagnostics(runs: list[RunRecord], out: Path) -> list[Path]:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
         written.append(_save(fig, out / "crossing_ratio.png"))
+    with_q = [r for r in runs if "q_random" in r.progress
+              and np.isfinite(r.progress["q_random"]).any()]
+    if with_q:  # the paper's Fig. 8: a conservative critic keeps random actions below data
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharex=True, sharey=True)
+        for label, group in _groups(with_q).items():
+            for ax, key in zip(axes, ("q_data", "q_random"), strict=True):
+                _band(ax, [(r.progress["step"], r.progress[key]) for r in group], label)
+        for ax, title in zip(axes, ("Q of dataset actions", "Q of uniformly random actions"),
+                             strict=True):
+            ax.set_xlabel("update")
+            ax.set_ylabel("critic's mean return")
+            ax.set_title(title)
+            ax.grid(alpha=0.3)
+        axes[0].legend(fontsize=8)
+        written.append(_save(fig, out / "q_data_vs_random.png"))
     return written
 
 
