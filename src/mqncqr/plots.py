@@ -138,48 +138,45 @@ def return_histogram(runs: list[RunRecord], out: Path) -> Path | None:
     return _save(fig, out / "return_histogram.png")
 
 
-def diagnostics(runs: list[RunRecord], out: Path) -> list[Path]:
-    """Z_low / Z_mean / Z_high (the paper's Fig. 6) and the crossing ratio over training."""
+def _panels(runs: list[RunRecord], keys: tuple, titles: tuple, ylabel: str, path: Path,
+            width: float) -> Path:
+    """One panel per progress column, each a mean with a min-max band per group of runs."""
     plt = _pyplot()
-    with_z = [r for r in runs if "z_low" in r.progress and np.isfinite(r.progress["z_low"]).any()]
-    written = []
-    if with_z:
-        fig, axes = plt.subplots(1, 3, figsize=(14, 4), sharex=True)
-        for label, group in _groups(with_z).items():
-            for ax, key in zip(axes, ("z_low", "z_mean", "z_high"), strict=True):
-                _band(ax, [(r.progress["step"], r.progress[key]) for r in group], label)
-        titles = ("Z_low = E[Z | tau < 0.1]", "Z_mean", "Z_high = E[Z | tau > 0.9]")
-        for ax, title in zip(axes, titles, strict=True):
-            ax.set_xlabel("update")
-            ax.set_ylabel("return quantile (dataset actions)")
-            ax.set_title(title)
-            ax.grid(alpha=0.3)
-        axes[0].legend(fontsize=8)
-        written.append(_save(fig, out / "z_tails.png"))
-        fig, ax = plt.subplots(figsize=(7, 4))
-        for label, group in _groups(with_z).items():
-            _band(ax, [(r.progress["step"], r.progress["crossing_ratio"]) for r in group], label)
+    fig, axes = plt.subplots(1, len(keys), figsize=(width, 4), sharex=True, squeeze=False)
+    axes = axes[0]
+    for label, group in _groups(runs).items():
+        for ax, key in zip(axes, keys, strict=True):
+            _band(ax, [(r.progress["step"], r.progress[key]) for r in group], label)
+    for ax, title in zip(axes, titles, strict=True):
         ax.set_xlabel("update")
-        ax.set_ylabel("fraction of adjacent quantile pairs that cross")
-        ax.set_title("crossing ratio (32 fixed fractions)")
+        ax.set_ylabel(ylabel)
+        ax.set_title(title)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        written.append(_save(fig, out / "crossing_ratio.png"))
-    with_q = [r for r in runs if "q_random" in r.progress
-              and np.isfinite(r.progress["q_random"]).any()]
-    if with_q:  # the paper's Fig. 8: a conservative critic keeps random actions below data
-        fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharex=True, sharey=True)
-        for label, group in _groups(with_q).items():
-            for ax, key in zip(axes, ("q_data", "q_random"), strict=True):
-                _band(ax, [(r.progress["step"], r.progress[key]) for r in group], label)
-        for ax, title in zip(axes, ("Q of dataset actions", "Q of uniformly random actions"),
-                             strict=True):
-            ax.set_xlabel("update")
-            ax.set_ylabel("critic's mean return")
-            ax.set_title(title)
-            ax.grid(alpha=0.3)
-        axes[0].legend(fontsize=8)
-        written.append(_save(fig, out / "q_data_vs_random.png"))
+    axes[0].legend(fontsize=8)
+    return _save(fig, path)
+
+
+def _with(runs: list[RunRecord], key: str) -> list[RunRecord]:
+    return [r for r in runs if key in r.progress and np.isfinite(r.progress[key]).any()]
+
+
+def diagnostics(runs: list[RunRecord], out: Path) -> list[Path]:
+    """Z_low / Z_mean / Z_high (the paper's Fig. 6), the crossing ratio, and Q of dataset vs
+    uniformly random actions (Fig. 8: a conservative critic keeps random actions below data)
+    over training."""
+    written = []
+    if with_z := _with(runs, "z_low"):
+        written.append(_panels(with_z, ("z_low", "z_mean", "z_high"),
+                               ("Z_low = E[Z | tau < 0.1]", "Z_mean", "Z_high = E[Z | tau > 0.9]"),
+                               "return quantile (dataset actions)", out / "z_tails.png", 14))
+        written.append(_panels(with_z, ("crossing_ratio",), ("crossing ratio (32 fixed "
+                                                              "fractions)",),
+                               "fraction of adjacent quantile pairs that cross",
+                               out / "crossing_ratio.png", 7))
+    if with_q := _with(runs, "q_random"):
+        written.append(_panels(with_q, ("q_data", "q_random"),
+                               ("Q of dataset actions", "Q of uniformly random actions"),
+                               "critic's mean return", out / "q_data_vs_random.png", 11))
     return written
 
 
