@@ -42,6 +42,7 @@ SLOW_CONFIGS = {
     "penalty_none": dict(penalty="none"),
     "critic_iqn": dict(critic="iqn"),
     "penalty_paper": dict(penalty="paper"),
+    "penalty_location": dict(penalty="location"),
     "lagrange_off": dict(lagrange_threshold=-1.0),
     "fixed_alpha": dict(learn_alpha=False),
     "target_policy": dict(target_policy=True),
@@ -165,7 +166,7 @@ def _check_update(config: MQNCQRConfig):
         assert float(first.log_alpha) == float(state.log_alpha)
         assert float(metrics1["alpha"]) == pytest.approx(config.alpha)
     # Lagrange multiplier: one Adam step in the direction of w * gap - threshold
-    lagrange = config.penalty == "cql" and config.lagrange_threshold > 0
+    lagrange = config.penalty in ("cql", "location") and config.lagrange_threshold > 0
     change = float(first.log_alpha_prime) - float(state.log_alpha_prime)
     if lagrange:
         excess = config.min_z_weight * float(metrics1["cql_gap"]) - config.lagrange_threshold

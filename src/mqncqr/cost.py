@@ -49,7 +49,7 @@ def by_fraction_flops(config) -> float | None:
     the loop is not used, None when V is not known in closed form (the median anchor under
     `count`)."""
     if (not getattr(config, "penalty_by_fraction", False) or config.critic != "mqn"
-            or config.penalty == "none" or penalty_in_prediction(config)):
+            or config.penalty in ("none", "location") or penalty_in_prediction(config)):
         return 0.0
     column = penalty_column_flops(config)
     if config.gap_weight == "width":  # tau_c and its grid: all G cells are needed

@@ -394,6 +394,17 @@ class Critic:
                                     -1)
         return z
 
+    def base_values(self, params, obs, act):
+        """An MQN's base value b(s, a) for every member of the ensemble. -> [E, ...]."""
+        if self.kind != "mqn":
+            raise ValueError("only an MQN critic has a base value")
+        lead = jnp.broadcast_shapes(obs.shape[:-1], act.shape[:-1])
+        obs = jnp.broadcast_to(obs, lead + obs.shape[-1:])
+        act = jnp.broadcast_to(act, lead + act.shape[-1:])
+        module = self.module
+        return jax.vmap(lambda p: module.apply(p, obs, act, method=MQNCritic.base)[..., 0])(
+            params)
+
     def grid_union(self, tau):
         """Fractions tau [..., K] joined with the `grid_size` - 1 points between the anchor and
         them: (union [..., K + G - 1], positions of tau in it [..., K])."""

@@ -28,6 +28,7 @@ from mqncqr.diagnostics import crossing_ratio, tail_means
 from mqncqr.fractions import SCHEMES, Fractions, fixed_fractions, sample_fractions
 from mqncqr.losses import (
     conservative_term,
+    cql_gap,
     cql_ood_logsumexp,
     lagrange_alpha,
     lagrange_loss,
@@ -48,7 +49,7 @@ from mqncqr.networks import (
 from mqncqr.risk import RiskMeasure, risk_fractions, risk_values
 from mqncqr.validation import FieldError, check_fields
 
-PENALTIES = ("cql", "paper", "none")
+PENALTIES = ("cql", "paper", "none", "location")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,7 +110,11 @@ class MQNCQRConfig:
     batch_size: int = 256
     """Minibatch size B."""
     penalty: str = "cql"
-    """Conservative penalty: 'cql' (released, default), 'paper' (eq. 15) or 'none'."""
+    """Conservative penalty: 'cql' (released, default), 'paper' (eq. 15), 'none', or
+    'location' (MQN only): the `cql` gap read on the base value b(s, a) alone, so that it
+    shifts every quantile of an action by the same amount and leaves the gaps, the shape of
+    the distribution, to quantile regression (the shift c of the paper's eq. 32;
+    docs/stochastic_mujoco.md)."""
     min_z_weight: float = 10.0
     """Weight w (alpha of eq. 15) of the conservative penalty."""
     lagrange_threshold: float = 10.0
@@ -189,6 +194,9 @@ class MQNCQRConfig:
                      nonnegative=("min_z_weight", "actor_lr_decay_start",
                                   "actor_lr_decay_steps"))
         RiskMeasure.parse(self.risk)
+        if self.penalty == "location" and self.critic != "mqn":
+            raise FieldError("penalty", self.penalty, "needs critic='mqn' (its base value b(s, "
+                             "a) is what it moves; an IQN critic has none)")
         actions = 3 * self.num_penalty_actions
         if self.penalty_chunks > 1 and (self.penalty != "cql" or actions % self.penalty_chunks):
             raise FieldError("penalty_chunks", self.penalty_chunks,
@@ -492,6 +500,19 @@ def actor_risk_sum(config: MQNCQRConfig, critic: Critic, critic_params, obs, act
     return block_sum(risk_sum, blocks, (), action, data, critic_params)[0]
 
 
+def location_gaps(critic: Critic, params, obs, act, ood_action, ood_logq):
+    """The `location` penalty's gap of every critic: the CQL(H) gap (`losses.cql_gap`) of the
+    base values, E_s[logsumexp_m (b_k(s, a_m) - log q(a_m))] - E_D[b_k(s, a)]. -> [E].
+
+    Z_k(s, a, tau) = b_k(s, a) + offsets of the gaps, and the base has no parameter in common
+    with the gaps (`networks.MQNCritic`): the penalty's gradient moves every quantile of an
+    action together. obs [B, S], act [B, A], ood_action [B, M, A], ood_logq [B, M].
+    """
+    b_ood = critic.base_values(params, obs[:, None, :], ood_action)  # [E, B, M]
+    b_data = critic.base_values(params, obs, act)[..., None]  # [E, B, 1]
+    return jax.vmap(cql_gap, in_axes=(0, None, 0))(b_ood, ood_logq, b_data)
+
+
 def critic_loss_of(critic_params, config: MQNCQRConfig, batch: Batch, pred: Fractions, target,
                    target_weights, ood: tuple, log_alpha_prime):
     """The critic loss sum_k qr_k + penalty (eq. 18-20 and SPEC 2.4) -> (loss, (mean qr,
@@ -518,6 +539,12 @@ def critic_loss_of(critic_params, config: MQNCQRConfig, batch: Batch, pred: Frac
     if fused:  # eq. 15, its value only: its gradient is in `prediction`
         gaps = ood_term
         penalty = config.min_z_weight * jnp.sum(gaps)
+    elif config.penalty == "location":
+        with jax.named_scope("penalty"):
+            gaps = location_gaps(critic, critic_params, batch.obs, batch.actions, ood_action,
+                                 ood_logq)  # [E]
+        penalty = conservative_term(gaps, log_alpha_prime, config.min_z_weight,
+                                    config.lagrange_threshold)
     elif config.penalty != "none":
         with jax.named_scope("penalty"):
             gaps = penalty_ood_terms(config, critic, critic_params, batch.obs, ood_action,
@@ -563,7 +590,7 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
     target = jax.lax.stop_gradient(target)
 
     # ---- actions for the conservative penalty (never differentiated) ----
-    if config.penalty == "cql":
+    if config.penalty in ("cql", "location"):
         ood_action, ood_logq = cql_penalty_actions(
             keys[3], actor, state.actor_params, batch.obs, batch.next_obs,
             config.num_penalty_actions)  # [B, 3M, A], [B, 3M]
@@ -583,7 +610,7 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
 
     # ---- Lagrange multiplier: from the value of the gap only ----
     log_alpha_prime, lagrange_opt = state.log_alpha_prime, state.lagrange_opt
-    if config.penalty == "cql" and config.lagrange_threshold > 0:
+    if config.penalty in ("cql", "location") and config.lagrange_threshold > 0:
         lag_grad = jax.grad(lagrange_loss)(log_alpha_prime, gaps, config.min_z_weight,
                                           config.lagrange_threshold)
         lag_update, lagrange_opt = lagrange_tx.update(lag_grad, lagrange_opt)
