@@ -183,3 +183,27 @@ def test_a_rerun_skips_and_a_study_with_other_settings_is_refused(finished_study
     with pytest.raises(ValueError, match="final_episodes"):
         run_study(load_study(other), tmp / "out", progress=False, log=log.append)
     assert (tmp / "out" / "study.json").read_text() == before
+
+
+def test_a_diverged_cell_is_reported_kept_and_not_retried_while_the_others_finish(
+        tmp_path, monkeypatch):
+    import mqncqr.compare as compare_module
+    from mqncqr.train import TrainingDiverged, train_seeds
+
+    def diverging(algo, config, runs, *args, **kwargs):
+        if algo.name == "mqn-cqr":
+            raise TrainingDiverged("training diverged, non-finite critic_loss at step 30")
+        return train_seeds(algo, config, runs, *args, **kwargs)
+
+    monkeypatch.setattr(compare_module, "train_seeds", diverging)
+    path = write(tmp_path, GOOD.replace("steps = 60", "steps = 30"))
+    log = []
+    results = run_study(load_study(path), tmp_path / "out", progress=False, log=log.append)
+    assert [r["label"] for r in results["rows"]] == ["bc"]
+    assert [(d["label"], d["seed"]) for d in results["diverged"]] == [
+        ("mqn-released", 0), ("mqn-released", 1)]
+    assert "**Diverged**: tp mqn-released seed 0" in (tmp_path / "out" / "results.md").read_text()
+    log.clear()
+    run_study(load_study(path), tmp_path / "out", progress=False, log=log.append)
+    assert sum("diverged earlier" in line for line in log) == 2
+    assert sum("finished earlier" in line for line in log) == 2

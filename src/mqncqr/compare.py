@@ -31,12 +31,13 @@ from mqncqr.study import (
     parse_assignment,
 )
 from mqncqr.tasks import get_task
-from mqncqr.train import RunArgs, TrainingInterrupted, train_seeds
+from mqncqr.train import RunArgs, TrainingDiverged, TrainingInterrupted, train_seeds
 
 METRICS = ("mean_return", "worst_0.1_return", "normalized_mean", "normalized_worst_0.1",
            "violation_ratio", "mean_velocity", "mean_abs_angle")
 # files a run writes before its first checkpoint: such a run can restart from scratch
 _EARLY_FILES = {"config.json", "progress.csv", "eval.csv", "tb", "checkpoints"}
+DIVERGED = "diverged.json"  # a run that stopped on non-finite numbers: its error, kept
 
 
 @dataclasses.dataclass(frozen=True)
@@ -188,6 +189,8 @@ def status(planned: PlannedRun) -> str:
     path = planned.path
     if not path.exists() or not any(path.iterdir()):
         return "new"
+    if (path / DIVERGED).is_file() and not (path / "summary.json").is_file():
+        return "diverged"
     if not (path / "config.json").is_file():
         raise ValueError(f"{path} exists but is not a run directory; move it away")
     differs = _saved_matches(planned)
@@ -226,7 +229,7 @@ def _groups(runs: list[PlannedRun], states: list[str], vmap_seeds: bool):
     """Runs to train together: the seeds of one (dataset, entry) in the same state."""
     groups = {}
     for planned, state in zip(runs, states, strict=True):
-        if state == "done":
+        if state in ("done", "diverged"):
             continue
         key = (planned.group, state) if vmap_seeds else (planned.group, state, planned.seed)
         groups.setdefault(key, []).append(planned)
@@ -260,6 +263,10 @@ def run_study(study: Study, out, progress: bool = True, log: Callable[[str], Non
         if state == "done":
             log(f"[{index[id(planned)] + 1}/{len(runs)}] {_name(planned)}: finished earlier, "
                 "skipped")
+        elif state == "diverged":
+            log(f"[{index[id(planned)] + 1}/{len(runs)}] {_name(planned)}: diverged earlier "
+                f"({planned.path / DIVERGED}; move the directory away to train it again), "
+                "skipped")
     data = {}
     for state, members in _groups(runs, states, study.vmap_seeds):
         first = members[0]
@@ -277,17 +284,31 @@ def run_study(study: Study, out, progress: bool = True, log: Callable[[str], Non
             train_seeds(get_algorithm(first.algo), first.config, [p.run for p in members],
                         data[spec.name], task, [p.path for p in members],
                         resume=state == "resume")
+        except TrainingDiverged as err:  # reported; the study goes on with the other cells
+            log(f"{_name(first)}: {err}")
+            for p in members:  # not retried by a rerun: the same seeds diverge the same way
+                p.path.mkdir(parents=True, exist_ok=True)
+                write_json_atomic(p.path / DIVERGED, {"error": str(err)})
         except TrainingInterrupted as err:
             raise TrainingInterrupted(
                 f"{_name(first)}: {str(err).split(';')[0]}; run the same `mqncqr compare` "
                 "command again to continue (finished runs are skipped, this one "
                 "resumes)") from None
-    results = summarize(runs, study)
+    failed = []
+    for p in runs:
+        if (p.path / DIVERGED).is_file() and not (p.path / "summary.json").is_file():
+            failed.append({"dataset": p.dataset, "label": p.label, "seed": p.seed,
+                           "error": read_json(p.path / DIVERGED).get("error")})
+    finished = [p for p in runs if (p.path / "summary.json").is_file()]
+    if not finished:
+        raise TrainingDiverged("every run diverged: " + "; ".join(f["error"] for f in failed))
+    results = summarize(finished, study)
+    results["diverged"] = failed
     if command:
         results = {"command": command, **results}
     write_json_atomic(out / "results.json", results)
     write_bytes_atomic(out / "results.md", results_markdown(results).encode())
-    figures = _learning_curves(runs, out)
+    figures = _learning_curves(finished, out)
     if figures:
         results["figure"] = str(figures[0])
         results["figures"] = [str(f) for f in figures]
@@ -376,6 +397,9 @@ def results_markdown(results: dict) -> str:
                 + ((f" {cited['normalized_mean']} / {cited['normalized_worst_0.1']} |"
                     if cited else " |") if paper else ""))
         lines.append("")
+    for f in results.get("diverged", []):
+        lines += [f"**Diverged**: {f['dataset'] or ''} {f['label']} seed {f['seed']}: "
+                  f"{f['error']}", ""]
     lines += ["## Runs", "",
               "| dataset | algo | seed | mean return | worst-0.1 return | violation ratio | "
               "best eval step | train time (s) |", "|---|---|---|---|---|---|---|---|"]
