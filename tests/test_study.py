@@ -207,3 +207,18 @@ def test_a_diverged_cell_is_reported_kept_and_not_retried_while_the_others_finis
     run_study(load_study(path), tmp_path / "out", progress=False, log=log.append)
     assert sum("diverged earlier" in line for line in log) == 2
     assert sum("finished earlier" in line for line in log) == 2
+
+
+def test_only_trains_the_chosen_cells_and_the_table_keeps_the_cells_finished_before(tmp_path):
+    path = write(tmp_path, GOOD.replace("steps = 60", "steps = 20"))
+    study = load_study(path)
+    log = []
+    first = run_study(study, tmp_path / "out", progress=False, log=log.append,
+                      only=("tp/bc",))
+    assert [r["label"] for r in first["rows"]] == ["bc"] and len(log) == 2
+    log.clear()
+    second = run_study(study, tmp_path / "out", progress=False, log=log.append,
+                       only=("tp/mqn-released",))
+    assert len(log) == 2 and all("mqn-released" in line for line in log)
+    assert [r["label"] for r in second["rows"]] == ["bc", "mqn-released"]
+    assert second["rows"][0] == first["rows"][0]

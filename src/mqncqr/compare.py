@@ -294,12 +294,13 @@ def run_study(study: Study, out, progress: bool = True, log: Callable[[str], Non
                 f"{_name(first)}: {str(err).split(';')[0]}; run the same `mqncqr compare` "
                 "command again to continue (finished runs are skipped, this one "
                 "resumes)") from None
+    tabulated = study_runs(study, out, runs)
     failed = []
-    for p in runs:
+    for p in tabulated:
         if (p.path / DIVERGED).is_file() and not (p.path / "summary.json").is_file():
             failed.append({"dataset": p.dataset, "label": p.label, "seed": p.seed,
                            "error": read_json(p.path / DIVERGED).get("error")})
-    finished = [p for p in runs if (p.path / "summary.json").is_file()]
+    finished = [p for p in tabulated if (p.path / "summary.json").is_file()]
     if not finished:
         raise TrainingDiverged("every run diverged: " + "; ".join(f["error"] for f in failed))
     results = summarize(finished, study)
@@ -313,6 +314,27 @@ def run_study(study: Study, out, progress: bool = True, log: Callable[[str], Non
         results["figure"] = str(figures[0])
         results["figures"] = [str(f) for f in figures]
     return results
+
+
+def study_runs(study: Study, out: Path, planned: list[PlannedRun]) -> list[PlannedRun]:
+    """Every run of the study that is planned now or was trained before (with --only, the
+    table still shows the cells finished earlier), in the study's order; the others' settings
+    are read back from their config.json."""
+    from mqncqr.train import read_run_config
+
+    by_path = {p.path: p for p in planned}
+    found = []
+    for spec in study.datasets:
+        for entry in study.entries:
+            for seed in study.seeds:
+                path = Path(out) / "runs" / (spec.name or "") / f"{entry.label}-seed{seed}"
+                if path in by_path:
+                    found.append(by_path[path])
+                elif (path / "summary.json").is_file() or (path / DIVERGED).is_file():
+                    algo, config, run, _ = read_run_config(path)
+                    found.append(PlannedRun(algo.name, seed, config, run, path, entry.label,
+                                            spec.name))
+    return found
 
 
 def _name(planned: PlannedRun) -> str:
@@ -345,7 +367,8 @@ def summarize(runs: list[PlannedRun], study: Study) -> dict:
                             "train_time_s": summary["train_time_s"]})
         row = {"dataset": first.dataset, "label": first.label, "algo": first.algo,
                "risk": getattr(first.config, "risk", "neutral (no risk option)"),
-               "runs": len(members), "seeds": [p.seed for p in members]}
+               "runs": len(members), "seeds": [p.seed for p in members],
+               "steps": first.run.steps}
         row.update({k: _mean_std([f.get(k) for f in finals]) for k in METRICS})
         spec = next(d for d in study.datasets if d.name == first.dataset)
         paper = dict(spec.paper).get(first.label)
