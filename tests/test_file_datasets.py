@@ -294,3 +294,25 @@ def test_a_folder_named_like_a_file_is_not_listed(monkeypatch, capsys, tmp_path)
     # every line of the project section is an entry of its own
     start = lines.index(f"project files in {root} ($MQNCQR_DATA_DIR):")
     assert all(line.startswith(f"  {root}") for line in lines[start + 1:])
+
+
+def test_compare_takes_a_file_its_env_presets_and_overrides(relabelled, capsys):
+    root, _, out = relabelled
+    argv = ["compare", "--algos", "bc", "cql", "--dataset", str(out), "--env", "Hopper-v5",
+            "--preset", "mujoco-cpu", "cql=hopper-medium-neutral", "--set", "hidden=16",
+            "actor_hidden=16", "bc.batch_size=32", "run.eval_every=0", "run.final_episodes=3",
+            "--steps", "20", "--seeds", "0", "--out", str(root / "cmp"), "--no-progress"]
+    assert main(argv) == 0, capsys.readouterr().err
+    results = json.loads((root / "cmp" / "results.json").read_text())
+    assert [r["algo"] for r in results["rows"]] == ["bc", "cql"]
+    configs = results["configs"]
+    assert configs["bc"]["batch_size"] == 32 and configs["bc"]["actor_hidden"] == 16
+    assert configs["cql"]["hidden"] == 16 and configs["cql"]["batch_size"] == 256
+    # the presets in the order given: the per-task actor learning rate over the protocol's
+    assert configs["cql"]["learn_alpha"] is True and configs["cql"]["actor_lr"] == 3e-5
+    assert configs["bc"]["actor_lr"] == 1e-4
+    saved = json.loads((root / "cmp" / "runs" / "cql-seed0" / "config.json").read_text())
+    assert saved["run"]["preset"] == ["mujoco-cpu", "hopper-medium-neutral"]
+    assert saved["run"]["env"] == "Hopper-v5" and saved["run"]["steps"] == 20
+    assert saved["run"]["eval_episodes"] == 50  # the protocol's
+    assert results["rows"][1]["mean_abs_angle"] is not None

@@ -61,8 +61,8 @@ def cli_study(algos, dataset: str, risk: str, seeds, steps: int | None, env=None
               stochastic=None, presets=(), assignments=()) -> Study:
     """The study of `mqncqr compare`'s flags: one dataset, one entry per algorithm.
 
-    presets: NAME (every algorithm) or ALGO=NAME; assignments: `--set [ALGO.|run.]FIELD=VALUE`
-    (no scope: every algorithm whose config has the field)."""
+    presets: NAME (every algorithm) or ALGO=NAME, applied in the order given; assignments:
+    `--set [ALGO.|run.]FIELD=VALUE` (no scope: every algorithm whose config has the field)."""
     from mqncqr.algos import get_algorithm
     from mqncqr.train import RunArgs
 
@@ -77,16 +77,15 @@ def cli_study(algos, dataset: str, risk: str, seeds, steps: int | None, env=None
     repeated = sorted({n for n in names if names.count(n) > 1})
     if repeated:
         raise StudyError(f"--algos repeats {repeated}")
-    common, own = [], {n: [] for n in names}
+    common, own = [], {n: [] for n in names}  # each algorithm's presets in the flags' order
     for text in presets:
         algo, _, name = text.rpartition("=")
         if not algo:
             common.append(name)
-            continue
-        key = get_algorithm(algo).name if algo.lower() != "run" else algo
-        if key not in own:
+        elif get_algorithm(algo).name not in own:
             raise StudyError(f"--preset {text}: {algo} is not among --algos {names}")
-        own[key].append(name)
+        for n in ([get_algorithm(algo).name] if algo else names):
+            own[n].append(name)
     sets, run = {n: {} for n in names}, {}
     for text in assignments:
         scope, field, value = parse_assignment(text, "--set")
@@ -102,7 +101,7 @@ def cli_study(algos, dataset: str, risk: str, seeds, steps: int | None, env=None
             raise StudyError(f"--set {text}: none of {names} has a field {field!r}")
         for n in targets:
             sets[n][field] = value
-    entries = tuple(build_entry(n, None, tuple(common) + tuple(own[n]), sets[n],
+    entries = tuple(build_entry(n, None, tuple(own[n]), sets[n],
                                 f"--algos {n}") for n in names)
     return check_study(Study((DatasetSpec(None, dataset, env, stochastic),), entries,
                              tuple(seeds), risk, steps, tuple(common), tuple(run.items())))
