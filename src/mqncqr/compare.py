@@ -31,12 +31,18 @@ from mqncqr.study import (
     parse_assignment,
 )
 from mqncqr.tasks import get_task
-from mqncqr.train import RunArgs, TrainingDiverged, TrainingInterrupted, train_seeds
+from mqncqr.train import (
+    LOCK_FILE,
+    RunArgs,
+    TrainingDiverged,
+    TrainingInterrupted,
+    train_seeds,
+)
 
 METRICS = ("mean_return", "worst_0.1_return", "normalized_mean", "normalized_worst_0.1",
            "violation_ratio", "mean_velocity", "mean_abs_angle")
 # files a run writes before its first checkpoint: such a run can restart from scratch
-_EARLY_FILES = {"config.json", "progress.csv", "eval.csv", "tb", "checkpoints"}
+_EARLY_FILES = {"config.json", "progress.csv", "eval.csv", "tb", "checkpoints", LOCK_FILE}
 DIVERGED = "diverged.json"  # a run that stopped on non-finite numbers: its error, kept
 
 
@@ -186,7 +192,7 @@ def _saved_matches(planned: PlannedRun) -> str | None:
 def status(planned: PlannedRun) -> str:
     """'done', 'resume' or 'new' (a directory left before any checkpoint is cleared)."""
     path = planned.path
-    if not path.exists() or not any(path.iterdir()):
+    if not path.exists() or not any(p.name != LOCK_FILE for p in path.iterdir()):
         return "new"
     if (path / DIVERGED).is_file() and not (path / "summary.json").is_file():
         return "diverged"

@@ -7,6 +7,7 @@ The host only logs, evaluates and checkpoints between those calls.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import functools
@@ -299,10 +300,58 @@ def make_train_chunk(algo: Algorithm, config, num_updates: int, num_seeds: int |
     return jax.jit(chunk, compiler_options=options or None)
 
 
+LOCK_FILE = ".writer.lock"  # in a run directory: held by the process that writes it
+
+
+class RunDirBusy(ValueError):
+    """Another live process writes this run directory."""
+
+
+class RunDirLock:
+    """An exclusive OS lock (flock) on OUT/.writer.lock for as long as a run writes OUT: a
+    second writer is refused at once, and the OS releases the lock when the writer ends,
+    crash or not. Readers (`evaluate`, `plot`) take no lock. Creates OUT if need be."""
+
+    def __init__(self, out: str | Path, create: bool = True):
+        self.out, self.create = Path(out), create
+        self.fd = None
+
+    def __enter__(self):
+        try:
+            import fcntl
+        except ImportError:  # not a POSIX system: no lock
+            return self
+        try:
+            if self.create:
+                self.out.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.out / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as err:
+            raise ValueError(f"cannot create the run directory {self.out}: "
+                             f"{err.strerror}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 64).decode(errors="replace").strip() or "another process"
+            os.close(fd)
+            raise RunDirBusy(f"{self.out} is being written by process {holder} (a live "
+                             "`mqncqr train` or `compare`); wait for it or stop it: "
+                             "`mqncqr evaluate` and `plot` can read the run meanwhile") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self.fd = fd
+        return self
+
+    def __exit__(self, *exc):
+        if self.fd is not None:
+            os.close(self.fd)  # closing releases the flock
+            self.fd = None
+
+
 def check_run_dir(out: str | Path) -> Path:
     """Refuse an output directory that exists and is not empty (nothing is overwritten)."""
     path = Path(out)
-    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+    if path.exists() and (not path.is_dir() or any(p.name != LOCK_FILE
+                                                   for p in path.iterdir())):
         raise ValueError(f"output directory {path} exists and is not empty; choose another "
                          "--out, or add --resume to continue the run in it")
     return path
@@ -575,7 +624,6 @@ def train_seeds(algo: Algorithm, config, runs: list[RunArgs], dataset: Transitio
         raise ValueError(f"seeds trained together must differ, got {seeds}")
     config.validate()
     run = runs[0]
-    multi = len(runs) > 1
     devices = run.batch_devices
     if devices == "auto":
         devices = auto_batch_devices(algo, config, dataset.obs_dim, dataset.act_dim)
@@ -586,6 +634,18 @@ def train_seeds(algo: Algorithm, config, runs: list[RunArgs], dataset: Transitio
         for out in outs:
             check_run_dir(out)
     env = task.make_env()  # before any directory is made: an env that cannot be built
+    with contextlib.ExitStack() as locks:  # one writer per run directory, until the summary
+        for out in outs:
+            locks.enter_context(RunDirLock(out, create=not resume))
+        return _train_locked(algo, config, runs, dataset, task, outs, resume, env, seeds,
+                             devices, mesh, options, fingerprint)
+
+
+def _train_locked(algo: Algorithm, config, runs: list[RunArgs], dataset: TransitionDataset,
+                  task, outs: list, resume: bool, env, seeds: list, devices: int, mesh,
+                  options: dict, fingerprint: str):
+    """`train_seeds` once its run directories are locked."""
+    run, multi = runs[0], len(runs) > 1
     hosts = [_RunHost(algo, config, r, dataset, o, resume, fingerprint,
                       tuple(seeds) if multi else (), devices, options)
              for r, o in zip(runs, outs, strict=True)]
