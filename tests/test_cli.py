@@ -240,3 +240,52 @@ def test_train_notes_when_its_steps_run_past_the_actors_decay():
     assert actor_frozen_note(decayed, 12_000) is None
     assert actor_frozen_note(decayed, 3000) is None
     assert actor_frozen_note(MQNCQRConfig(), 10**6) is None
+
+
+def test_train_config_starts_a_new_run_with_a_saved_configuration(tmp_path, capsys):
+    first = tmp_path / "first"
+    flags = ["--dataset", "two-paths", "--dataset-size", "300", "--steps", "20",
+             "--scan-steps", "10", "--eval-every", "0", "--final-episodes", "5", *TINY,
+             "--gamma", "0.9"]
+    code, _, err = run_cli(["train", *flags, "--out", str(first)], capsys)
+    assert code == 0, err
+    second = tmp_path / "second"
+    code, _, err = run_cli(["train", "--config", str(first / "config.json"), "--seed", "4",
+                            "--steps", "30", "--no-progress", "--out", str(second)], capsys)
+    assert code == 0, err
+    a, b = (json.loads((d / "config.json").read_text()) for d in (first, second))
+    assert a["config"] == b["config"] and b["config"]["gamma"] == 0.9
+    assert b["run"]["seed"] == 4 and b["run"]["steps"] == 30
+    assert {k: v for k, v in a["run"].items() if k not in ("seed", "steps", "out")} == {
+        k: v for k, v in b["run"].items() if k not in ("seed", "steps", "out")}
+    assert json.loads((first / "summary.json").read_text())["steps"] == 20  # left alone
+    code, _, err = run_cli(["train", "--config", str(first), "--algo", "cql"], capsys)
+    assert_one_line_error(code, err, "is a mqn-cqr configuration")
+    (tmp_path / "bad.json").write_text('{"algo": "mqn-cqr", "config": {"hiden": 3}}')
+    code, _, err = run_cli(["train", "--config", str(tmp_path / "bad.json")], capsys)
+    assert_one_line_error(code, err, "bad.json is malformed")
+
+
+def test_presets_show_prints_a_configuration_that_train_config_reads(tmp_path, capsys):
+    from mqncqr.algos import get_algorithm
+    from mqncqr.algos.presets import apply_presets
+
+    code, out, err = run_cli(["presets", "--show", "mujoco-cpu", "--algo", "cql"], capsys)
+    assert code == 0, err
+    shown = json.loads(out)
+    want = apply_presets(get_algorithm("cql").default_config(), ["mujoco-cpu"])
+    assert shown["algo"] == "cql" and shown["config"] == json.loads(json.dumps(
+        dataclasses.asdict(want)))
+    assert shown["run"]["steps"] == 25_000 and shown["run"]["eval_episodes"] == 50
+    path = tmp_path / "cql.json"
+    path.write_text(out)
+    run = tmp_path / "run"
+    code, _, err = run_cli(["train", "--config", str(path), "--dataset", "two-paths",
+                            "--dataset-size", "300", "--steps", "10", "--scan-steps", "10",
+                            "--eval-every", "0", "--final-episodes", "5", "--no-progress",
+                            "--out", str(run)], capsys)
+    assert code == 0, err
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["algo"] == "cql" and saved["config"]["hidden"] == 64
+    code, _, err = run_cli(["presets", "--show", "nope"], capsys)
+    assert_one_line_error(code, err, "unknown preset")

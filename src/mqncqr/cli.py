@@ -130,17 +130,23 @@ def cmd_train(argv: list[str]) -> int:
     pre.add_argument("--preset", nargs="*", default=[])
     pre.add_argument("--env", default=None)
     pre.add_argument("--stochastic", default=None)
+    pre.add_argument("--config", default=None)
     known, _ = pre.parse_known_args(argv)
-    algo = get_algorithm(known.algo)
-    task = get_task(known.dataset, known.env, known.stochastic)
-    config = apply_presets(task.configure(algo.default_config()), known.preset)
-    if "--risk" not in argv and hasattr(config, "risk") and not any(
-            "risk" in PRESETS.get(name, {}) for name in known.preset):
-        config = dataclasses.replace(config, risk="cvar:0.1")  # the front door is risk-averse
-    run_defaults = RunArgs(**dict(task.run_overrides, **run_presets(known.preset),
-                                  algo=algo.name, dataset=task.name,
-                                  preset=tuple(known.preset), env=known.env,
-                                  stochastic=known.stochastic))
+    if known.config:  # a saved configuration: its values are the defaults the flags override
+        algo, config, run_defaults = _saved_configuration(known.config, argv, known)
+        task = get_task(run_defaults.dataset, run_defaults.env, run_defaults.stochastic)
+        argv = _without_option(argv, "--config")
+    else:
+        algo = get_algorithm(known.algo)
+        task = get_task(known.dataset, known.env, known.stochastic)
+        config = apply_presets(task.configure(algo.default_config()), known.preset)
+        if "--risk" not in argv and hasattr(config, "risk") and not any(
+                "risk" in PRESETS.get(name, {}) for name in known.preset):
+            config = dataclasses.replace(config, risk="cvar:0.1")  # the front door: risk-averse
+        run_defaults = RunArgs(**dict(task.run_overrides, **run_presets(known.preset),
+                                      algo=algo.name, dataset=task.name,
+                                      preset=tuple(known.preset), env=known.env,
+                                      stochastic=known.stochastic))
 
     fields = [
         ("run", Annotated[RunArgs, tyro.conf.OmitArgPrefixes],
@@ -185,6 +191,42 @@ def cmd_train(argv: list[str]) -> int:
     for r, summary in zip(runs, summaries, strict=True):
         _print_summary(algo, config, r, summary, Path(r.out))
     return 0
+
+
+def _without_option(argv: list[str], flag: str) -> list[str]:
+    """argv without `flag VALUE` / `flag=VALUE`."""
+    out, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == flag:
+            skip = True
+        elif not arg.startswith(flag + "="):
+            out.append(arg)
+    return out
+
+
+def _saved_configuration(path: str, argv: list[str], known):
+    """(algo, config, run defaults) of `train --config FILE`: a run's config.json or a file
+    written by `mqncqr presets --show`. Presets and data flags given beside it apply on top;
+    the new run gets its own directory (--out, or a new default)."""
+    from mqncqr.algos import get_algorithm
+    from mqncqr.algos.presets import apply_presets, run_presets
+    from mqncqr.train import read_config_file
+
+    algo, config, run = read_config_file(path)
+    if "--algo" in argv and get_algorithm(known.algo).name != algo.name:
+        raise CliError(f"--config {path} is a {algo.name} configuration; --algo "
+                       f"{known.algo} cannot change it")
+    given = {flag: getattr(known, flag[2:]) for flag in ("--dataset", "--env", "--stochastic")
+             if any(a == flag or a.startswith(flag + "=") for a in argv)}
+    dataset = given.get("--dataset", run.dataset)
+    config = apply_presets(config, known.preset)
+    run = dataclasses.replace(run, **run_presets(known.preset))
+    run = dataclasses.replace(run, dataset=dataset, env=given.get("--env", run.env),
+                              stochastic=given.get("--stochastic", run.stochastic),
+                              preset=run.preset + tuple(known.preset), out=None, seeds=())
+    return algo, config, run
 
 
 def _cpu_devices(batch_devices, algo, config, dataset) -> int:
@@ -279,12 +321,20 @@ def _resume(argv: list[str]) -> int:
 def cmd_presets(argv: list[str]) -> int:
     from mqncqr.algos.presets import PRESETS, RUN_PRESETS, SHARED
 
-    if argv in (["-h"], ["--help"]):
-        print("usage: mqncqr presets\n\nEvery named preset and the fields it sets "
-              "(apply with mqncqr train --preset NAME ...).")
+    parser = _Parser(prog="mqncqr presets", description="Every named preset and the fields "
+                     "it sets (apply with mqncqr train --preset NAME ...).")
+    parser.add_argument("--show", metavar="NAME", help="print one preset as a configuration "
+                        "file for `mqncqr train --config FILE` (the algorithm's defaults with "
+                        "the preset applied)")
+    parser.add_argument("--algo", default="mqn-cqr", help="the algorithm of --show")
+    args = parser.parse_args(argv)
+    if args.show:
+        import json
+
+        from mqncqr.train import preset_configuration
+
+        print(json.dumps(preset_configuration(args.show, args.algo), indent=2))
         return 0
-    if argv:
-        raise CliError("`mqncqr presets` takes no arguments")
     for name, overrides in PRESETS.items():
         runs = ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in RUN_PRESETS.get(name,
                                                                                   {}).items())

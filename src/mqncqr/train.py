@@ -13,7 +13,6 @@ import dataclasses
 import functools
 import glob
 import hashlib
-import json
 import os
 import signal
 import sys
@@ -798,23 +797,62 @@ def read_run_config(run_dir: str | Path):
 
     Raises ValueError naming the file when it is missing or malformed.
     """
-    from mqncqr.algos import get_algorithm
-
     config_path = Path(run_dir) / "config.json"
     if not config_path.is_file():
         raise ValueError(f"{config_path} not found: is {run_dir} a run directory?")
+    saved = read_json(config_path)
+    algo, config, run = _configuration_of(saved, str(config_path))
     try:
-        saved = json.loads(config_path.read_text())
-        algo = get_algorithm(saved["algo"])
-        config = algo.config_cls(**saved["config"])
-        run = RunArgs(**{**saved["run"], "preset": tuple(saved["run"].get("preset", ())),
-                         "seeds": tuple(saved["run"].get("seeds", ()))})
         dims = saved["dataset"]["obs_dim"], saved["dataset"]["act_dim"]
-        run.validate()  # a hand-edited value of the wrong type fails here, not later
-        config.validate()
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as err:
+    except (KeyError, TypeError) as err:
         raise ValueError(f"{config_path} is malformed: {err}") from None
     return algo, config, run, dims
+
+
+def _configuration_of(saved: dict, source: str):
+    """(algo, config, run args) of a configuration record {"algo", "config", "run"}."""
+    from mqncqr.algos import get_algorithm
+
+    if not isinstance(saved, dict):
+        raise ValueError(f"{source} is malformed: not a JSON object")
+    try:
+        algo = get_algorithm(saved["algo"])
+        fields = {f.name: f for f in dataclasses.fields(algo.config_cls)}
+        values = {k: tuple(v) if isinstance(v, list) and k in fields else v
+                  for k, v in saved["config"].items()}
+        config = algo.config_cls(**values)
+        run = saved.get("run", {})
+        run = RunArgs(**{**run, "preset": tuple(run.get("preset", ())),
+                         "seeds": tuple(run.get("seeds", ()))})
+        run.validate()  # a hand-edited value of the wrong type fails here, not later
+        config.validate()
+    except (KeyError, TypeError, ValueError, AttributeError) as err:
+        raise ValueError(f"{source} is malformed: {err}") from None
+    return algo, config, run
+
+
+def read_config_file(path: str | Path):
+    """(algo, config, run args) of a run directory's config.json (the directory itself may be
+    given) or of a file `mqncqr presets --show` wrote."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "config.json"
+    if not path.is_file():
+        raise ValueError(f"--config {path}: no such file")
+    return _configuration_of(read_json(path), str(path))
+
+
+def preset_configuration(name: str, algo_name: str = "mqn-cqr") -> dict:
+    """A configuration record of `algo_name`'s defaults with preset `name` applied (and the
+    run settings it sets), for `mqncqr train --config`."""
+    from mqncqr.algos import get_algorithm
+    from mqncqr.algos.presets import apply_presets, run_presets
+
+    algo = get_algorithm(algo_name)
+    config = apply_presets(algo.default_config(), [name])
+    run = RunArgs(algo=algo.name, preset=(name,), **run_presets([name]))
+    return {"algo": algo.name, "config": dataclasses.asdict(config),
+            "run": dataclasses.asdict(run)}
 
 
 def load_run(run_dir: str | Path, checkpoint: str = "last"):
