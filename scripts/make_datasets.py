@@ -2,8 +2,9 @@
 
 For each (env, level) of the study, in order: `mqncqr collect` with a fixed seed (one SAC run
 per env, shared by its levels and resumed if interrupted), then `mqncqr relabel --variant
-official` with a fixed seed. Files go to a cache folder outside the repository
-(`$MQNCQR_DATA`, default `~/.cache/mqncqr/datasets`); they are never committed. After each
+official` with a fixed seed. Files go to the project's data folder outside the repository
+(`$MQNCQR_DATA_DIR`, default `~/.mqncqr/datasets`, where `mqncqr datasets` lists them); they
+are never committed. After each
 file the manifest (`--manifest`, committed) gains its size, sha256, how long it took, and the
 behaviour policy's return on the plain and the risky task, read from the file's own complete
 episodes (the data's stochastic actions, as D4RL's behaviour returns are).
@@ -21,7 +22,6 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import os
 import subprocess
 import sys
 import time
@@ -29,7 +29,13 @@ from pathlib import Path
 
 from mqncqr.collect.pipeline import collect
 from mqncqr.collect.sac import SACConfig
-from mqncqr.data.formats import check_arrays, episode_returns, read_hdf5_arrays, save_hdf5
+from mqncqr.data.formats import (
+    check_arrays,
+    episode_returns,
+    project_root,
+    read_hdf5_arrays,
+    save_hdf5,
+)
 from mqncqr.data.relabel import relabel
 from mqncqr.envs.stochastic import ENV_IDS
 from mqncqr.evaluate import normalize, worst_fraction_mean
@@ -74,8 +80,7 @@ def commit() -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--data", default=os.environ.get(
-        "MQNCQR_DATA", str(Path.home() / ".cache" / "mqncqr" / "datasets")))
+    parser.add_argument("--data", default=str(project_root()))
     parser.add_argument("--manifest", default=str(
         Path(__file__).parents[1] / "docs" / "results" / "stochastic_mujoco" / "datasets.json"))
     parser.add_argument("--only", nargs="*", help="TASK-LEVEL names, e.g. hopper-medium")

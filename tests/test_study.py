@@ -222,3 +222,13 @@ def test_only_trains_the_chosen_cells_and_the_table_keeps_the_cells_finished_bef
     assert len(log) == 2 and all("mqn-released" in line for line in log)
     assert [r["label"] for r in second["rows"]] == ["bc", "mqn-released"]
     assert second["rows"][0] == first["rows"][0]
+
+
+def test_dataset_paths_expand_the_data_folder_and_other_variables(tmp_path, monkeypatch):
+    from mqncqr.data.formats import project_root
+
+    text = GOOD.replace('path = "two-paths"', 'path = "${MQNCQR_DATA_DIR}/a.hdf5"')
+    monkeypatch.delenv("MQNCQR_DATA_DIR", raising=False)
+    assert load_study(write(tmp_path, text)).datasets[0].path == str(project_root() / "a.hdf5")
+    monkeypatch.setenv("MQNCQR_DATA_DIR", str(tmp_path / "data"))
+    assert load_study(write(tmp_path, text)).datasets[0].path == str(tmp_path / "data" / "a.hdf5")

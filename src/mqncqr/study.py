@@ -11,7 +11,7 @@ from a study file, TOML or JSON (`--study FILE`, e.g. `studies/stochastic_mujoco
     eval_episodes = 20
     [[datasets]]
     name = "hopper-medium"      # its folder under OUT/runs and its label in the tables
-    path = "${MQNCQR_DATA}/hopper_medium-v5-official.hdf5"   # a file, minari:ID or built-in
+    path = "${MQNCQR_DATA_DIR}/hopper_medium-v5-official.hdf5"   # a file, minari:ID or built-in
     env = "Hopper-v5"           # optional, as `mqncqr train --env` / --stochastic
     paper = { mqn-cqr = [59.0, 37.3] }   # optional: numbers to print beside a label's row
     [[algos]]
@@ -20,9 +20,9 @@ from a study file, TOML or JSON (`--study FILE`, e.g. `studies/stochastic_mujoco
     preset = ["{dataset}-cvar0.1", "released"]   # {dataset}: the dataset's name
     set = { min_z_weight = 5.0 }
 
-`${MQNCQR_DATA}` (and any other variable) is expanded; unset, MQNCQR_DATA is
-`~/.cache/mqncqr/datasets`, where `scripts/make_datasets.py` writes. Every problem is one line
-naming the file and the entry (`StudyError`).
+`${MQNCQR_DATA_DIR}` (and any other variable) is expanded; unset, it is the project's data
+folder (`data.formats.project_root`, `~/.mqncqr/datasets`), where `scripts/make_datasets.py`
+writes. Every problem is one line naming the file and the entry (`StudyError`).
 """
 
 from __future__ import annotations
@@ -34,7 +34,6 @@ import re
 import tomllib
 from pathlib import Path
 
-DATA_DIR_DEFAULT = Path.home() / ".cache" / "mqncqr" / "datasets"
 _TOP_KEYS = {"seeds", "steps", "risk", "preset", "run", "datasets", "algos", "vmap_seeds"}
 _DATASET_KEYS = {"name", "path", "env", "stochastic", "paper"}
 _ENTRY_KEYS = {"algo", "label", "preset", "set"}
@@ -131,8 +130,10 @@ def parse_assignment(text: str, where: str) -> tuple[str, str, object]:
 
 
 def _expand(path: str) -> str:
+    from mqncqr.data.formats import project_root
+
     env = dict(os.environ)
-    env.setdefault("MQNCQR_DATA", str(DATA_DIR_DEFAULT))
+    env.setdefault("MQNCQR_DATA_DIR", str(project_root()))
     expanded = re.sub(r"\$\{(\w+)\}|\$(\w+)",
                       lambda m: env.get(m.group(1) or m.group(2), m.group(0)), path)
     return os.path.expanduser(expanded)
