@@ -121,9 +121,9 @@ def main() -> int:
                 how = {"command": f"mqncqr collect --env {env_id} --level {level} --size "
                                   f"{args.size} --seed {SEED} --sac-steps {args.sac_steps}",
                        "sac": dataclasses.asdict(config),
-                       "sac_final_eval_return": meta.get("expert_eval_return"),
-                       "medium_step": meta.get("medium_step"),
-                       "medium_eval_return": meta.get("medium_eval_return")}
+                       **{k: meta.get(k) for k in ("expert_step", "expert_eval_return",
+                                                   "medium_step", "medium_eval_return",
+                                                   "sac_evals")}}
             else:
                 arrays, metadata = read_hdf5_arrays(plain)
                 check_arrays(arrays, str(plain))

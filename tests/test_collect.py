@@ -9,7 +9,7 @@ import pytest
 from conftest import assert_one_line_error
 
 from mqncqr.cli import main
-from mqncqr.collect.pipeline import choose_medium, collect
+from mqncqr.collect.pipeline import choose_levels, collect
 from mqncqr.collect.sac import SACConfig, train_sac
 from mqncqr.data.formats import load_hdf5, read_hdf5_arrays
 
@@ -57,7 +57,7 @@ def test_each_level_passes_the_loader_with_timeouts_at_episode_cuts(uninterrupte
     assert saved["level"] == level and saved["env_id"] == "Hopper-v5"
     n = len(arrays["rewards"])
     if level == "medium-replay":  # the buffer up to the medium policy's step
-        assert n == meta["medium_step"] == choose_medium(record["evals"])[0]
+        assert n == meta["medium_step"] == choose_levels(record["evals"])["medium_step"]
     else:
         assert n == size
     assert len(data) == n  # next_observations are stored: no row is dropped
@@ -219,3 +219,19 @@ def test_the_sac_trainer_compiles_with_the_offline_trainers_cpu_options():
             text = block.lower(state, data, 1000, jax.random.PRNGKey(1)).compile().as_text()
             fusions[label] = text.count("__ynn_fusion")
     assert fusions["dots only"] < fusions["default"]
+
+
+@pytest.mark.parametrize("evals,expert,medium", [
+    ([[10, 5.0], [20, 400.0], [30, 1100.0], [40, 3000.0], [50, 3300.0]], 50, 30),
+    # training that collapsed at its end: the expert is the best checkpoint, not the last
+    ([[10, 2.0], [20, 800.0], [30, 1200.0], [40, 3200.0], [50, 1700.0], [60, 8.0]], 40, 30),
+    ([[10, 7.0]], 10, 10),  # one evaluation: both levels are it
+])
+def test_levels_are_the_best_checkpoint_and_a_third_of_it_before_it(evals, expert, medium):
+    levels = choose_levels(evals)
+    assert levels["expert_step"] == expert and levels["medium_step"] == medium
+    best = max(score for _, score in evals)
+    assert levels["expert_eval_return"] == best and levels["medium_target"] == best / 3
+    before = [e for e in evals if e[0] < expert] or evals[:1]
+    assert abs(levels["medium_eval_return"] - best / 3) == min(abs(s - best / 3)
+                                                               for _, s in before)

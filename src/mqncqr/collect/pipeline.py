@@ -1,7 +1,8 @@
 """The D4RL recipe on Gymnasium v5 (SPEC 4.3): one SAC run, then rollouts per level.
 
-* `expert`: the final SAC policy; `medium`: the evaluated checkpoint whose return is closest
-  to one third of the expert's; `random`: a randomly initialised policy;
+* `expert`: the best evaluated SAC checkpoint (the final one unless training degraded near its
+  end); `medium`: the evaluated checkpoint before it whose return is closest to one third of
+  the expert's; `random`: a randomly initialised policy;
   `medium-replay`: SAC's replay buffer up to the medium checkpoint; `medium-expert`: medium
   followed by expert. Policies act stochastically while collecting, as D4RL's did.
 * Episodes last at most the env's time limit; a step cut by it is a timeout, not a terminal,
@@ -68,13 +69,21 @@ def _concat(a: dict, b: dict) -> dict:
     return {k: np.concatenate([a[k], b[k]]) for k in a}
 
 
-def choose_medium(evals: list) -> tuple[int, float, float]:
-    """(step, return) of the evaluation closest to a third of the final one, and the target."""
-    final = evals[-1][1]
-    target = final / 3.0
-    candidates = evals[:-1] or evals
-    step, score = min(candidates, key=lambda e: abs(e[1] - target))
-    return int(step), float(score), float(target)
+def choose_levels(evals: list) -> dict:
+    """The SAC checkpoints behind `expert` and `medium`, from [(step, mean return)].
+
+    `expert`: the best evaluated checkpoint (the final one unless training degraded near its
+    end, as SAC on Hopper can); `medium`: among the evaluations before it, the one closest to
+    a third of the expert's return.
+    """
+    best = max(range(len(evals)), key=lambda i: (evals[i][1], -i))  # the first of equals
+    expert_step, expert_score = evals[best]
+    target = expert_score / 3.0
+    candidates = evals[:best] or evals[:1]
+    medium_step, medium_score = min(candidates, key=lambda e: abs(e[1] - target))
+    return {"expert_step": int(expert_step), "expert_eval_return": float(expert_score),
+            "medium_step": int(medium_step), "medium_eval_return": float(medium_score),
+            "medium_target": float(target)}
 
 
 def collect(env_id: str, level: str, size: int, out: str | Path, config: SACConfig,
@@ -109,12 +118,11 @@ def collect(env_id: str, level: str, size: int, out: str | Path, config: SACConf
     else:
         record = train_sac(config, work, progress)
         evals = record["evals"]
-        medium_step, medium_score, target = choose_medium(evals)
-        meta.update(sac_work=str(work), sac_evals=evals, expert_step=evals[-1][0],
-                    expert_eval_return=evals[-1][1], medium_step=medium_step,
-                    medium_eval_return=medium_score, medium_target=target)
-        policy = {name: load_policy(work, step, act_dim, obs_dim, config.hidden)
-                  for name, step in (("medium", medium_step), ("expert", evals[-1][0]))}
+        levels = choose_levels(evals)
+        medium_step = levels["medium_step"]
+        meta.update(sac_work=str(work), sac_evals=evals, **levels)
+        policy = {name: load_policy(work, levels[f"{name}_step"], act_dim, obs_dim,
+                                    config.hidden) for name in ("medium", "expert")}
         if level == "medium-replay":
             from mqncqr.algos import cql
             from mqncqr.collect.sac import ReplayBuffer, _restore
