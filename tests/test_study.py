@@ -13,8 +13,8 @@ from hypothesis import strategies as st
 from mqncqr.algos.mqn_cqr import MQNCQRConfig
 from mqncqr.algos.presets import apply_presets
 from mqncqr.cli import main
-from mqncqr.compare import cli_study, plan_study, run_study
-from mqncqr.study import StudyError, coerce_field, load_study, parse_assignment
+from mqncqr.compare import plan_study, run_study
+from mqncqr.study import StudyError, cli_study, coerce_field, load_study, parse_assignment
 from mqncqr.train import RunArgs
 
 GOOD = """

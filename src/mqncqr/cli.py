@@ -460,8 +460,8 @@ def cmd_plot(argv: list[str]) -> int:
 
 def cmd_compare(argv: list[str]) -> int:
     from mqncqr.algos import ALGORITHMS, get_algorithm
-    from mqncqr.compare import cli_study, results_markdown, run_study
-    from mqncqr.study import load_study
+    from mqncqr.compare import results_markdown, run_study
+    from mqncqr.study import cli_study, load_study
     from mqncqr.train import RunArgs, request_cpu_devices
 
     parser = _Parser(

@@ -20,16 +20,7 @@ import numpy as np
 
 from mqncqr.algos import get_algorithm
 from mqncqr.io import read_json, write_bytes_atomic, write_json_atomic
-from mqncqr.study import (
-    DatasetSpec,
-    Study,
-    StudyError,
-    build_entry,
-    check_study,
-    coerce_field,
-    entry_presets,
-    parse_assignment,
-)
+from mqncqr.study import Study, StudyError, cli_study, entry_presets
 from mqncqr.tasks import get_task
 from mqncqr.train import (
     LOCK_FILE,
@@ -61,62 +52,6 @@ class PlannedRun:
     def group(self) -> tuple:
         """Runs of one group differ only in their seed: they train in one vmapped program."""
         return (self.dataset, self.label)
-
-
-def cli_study(algos, dataset: str, risk: str, seeds, steps: int | None, env=None,
-              stochastic=None, presets=(), assignments=()) -> Study:
-    """The study of `mqncqr compare`'s flags: one dataset, one entry per algorithm.
-
-    presets: NAME (every algorithm) or ALGO=NAME, applied in the order given; assignments:
-    `--set [ALGO.|run.]FIELD=VALUE` (no scope: every algorithm whose config has the field)."""
-    from mqncqr.algos import get_algorithm
-    from mqncqr.train import RunArgs
-
-    if not algos:
-        raise StudyError("--algos needs at least one algorithm")
-    names = []
-    for a in algos:
-        try:
-            names.append(get_algorithm(a).name)
-        except ValueError as err:
-            raise StudyError(f"--algos: {err}") from None
-    repeated = sorted({n for n in names if names.count(n) > 1})
-    if repeated:
-        raise StudyError(f"--algos repeats {repeated}")
-    common, own = [], {n: [] for n in names}  # each algorithm's presets in the flags' order
-    for text in presets:
-        algo, _, name = text.rpartition("=")
-        if not algo:
-            common.append(name)
-        elif get_algorithm(algo).name not in own:
-            raise StudyError(f"--preset {text}: {algo} is not among --algos {names}")
-        for n in ([get_algorithm(algo).name] if algo else names):
-            own[n].append(name)
-    sets, run = {n: {} for n in names}, {}
-    for text in assignments:
-        scope, field, value = parse_assignment(text, "--set")
-        if scope == "run":
-            run[field] = coerce_field(RunArgs, field, value, f"--set {text}")
-            continue
-        targets = [get_algorithm(scope).name] if scope else [
-            n for n in names if field in {f.name for f in dataclasses.fields(
-                get_algorithm(n).config_cls)}]
-        if scope and targets[0] not in sets:
-            raise StudyError(f"--set {text}: {scope} is not among --algos {names}")
-        if not targets:
-            raise StudyError(f"--set {text}: none of {names} has a field {field!r}")
-        for n in targets:
-            sets[n][field] = value
-    entries = tuple(build_entry(n, None, tuple(own[n]), sets[n],
-                                f"--algos {n}") for n in names)
-    return check_study(Study((DatasetSpec(None, dataset, env, stochastic),), entries,
-                             tuple(seeds), risk, steps, tuple(common), tuple(run.items())))
-
-
-def plan(algos, dataset: str, risk: str, seeds, steps: int | None, out,
-         progress: bool = True) -> list[PlannedRun]:
-    """The runs of `mqncqr compare --algos ... --dataset ...` (see `plan_study`)."""
-    return plan_study(cli_study(algos, dataset, risk, seeds, steps), out, progress)
 
 
 def plan_study(study: Study, out, progress: bool = True, only=()) -> list[PlannedRun]:

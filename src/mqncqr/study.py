@@ -34,6 +34,12 @@ import re
 import tomllib
 from pathlib import Path
 
+from mqncqr.algos import get_algorithm
+from mqncqr.algos.presets import apply_presets
+from mqncqr.data.formats import project_root
+from mqncqr.risk import RiskMeasure
+from mqncqr.train import SEED_LIMIT, RunArgs
+
 _TOP_KEYS = {"seeds", "steps", "risk", "preset", "run", "datasets", "algos", "vmap_seeds"}
 _DATASET_KEYS = {"name", "path", "env", "stochastic", "paper"}
 _ENTRY_KEYS = {"algo", "label", "preset", "set"}
@@ -130,8 +136,6 @@ def parse_assignment(text: str, where: str) -> tuple[str, str, object]:
 
 
 def _expand(path: str) -> str:
-    from mqncqr.data.formats import project_root
-
     env = dict(os.environ)
     env.setdefault("MQNCQR_DATA_DIR", str(project_root()))
     expanded = re.sub(r"\$\{(\w+)\}|\$(\w+)",
@@ -173,9 +177,6 @@ def _items(raw: dict, key: str, allowed: set, src: str):
 
 def build_entry(algo: str, label: str | None, preset, overrides: dict, where: str) -> Entry:
     """An entry with its config checked now (algorithm, presets, fields, values)."""
-    from mqncqr.algos import get_algorithm
-    from mqncqr.algos.presets import apply_presets
-
     try:
         algorithm = get_algorithm(algo)
     except ValueError as err:
@@ -193,11 +194,55 @@ def build_entry(algo: str, label: str | None, preset, overrides: dict, where: st
     return Entry(algorithm.name, label or algorithm.name, tuple(preset), pairs)
 
 
+def cli_study(algos, dataset: str, risk: str, seeds, steps: int | None, env=None,
+              stochastic=None, presets=(), assignments=()) -> Study:
+    """The study of `mqncqr compare`'s flags: one dataset, one entry per algorithm.
+
+    presets: NAME (every algorithm) or ALGO=NAME, applied in the order given; assignments:
+    `--set [ALGO.|run.]FIELD=VALUE` (no scope: every algorithm whose config has the field)."""
+    if not algos:
+        raise StudyError("--algos needs at least one algorithm")
+    names = []
+    for a in algos:
+        try:
+            names.append(get_algorithm(a).name)
+        except ValueError as err:
+            raise StudyError(f"--algos: {err}") from None
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise StudyError(f"--algos repeats {repeated}")
+    common, own = [], {n: [] for n in names}  # each algorithm's presets in the flags' order
+    for text in presets:
+        algo, _, name = text.rpartition("=")
+        if not algo:
+            common.append(name)
+        elif get_algorithm(algo).name not in own:
+            raise StudyError(f"--preset {text}: {algo} is not among --algos {names}")
+        for n in ([get_algorithm(algo).name] if algo else names):
+            own[n].append(name)
+    sets, run = {n: {} for n in names}, {}
+    for text in assignments:
+        scope, field, value = parse_assignment(text, "--set")
+        if scope == "run":
+            run[field] = coerce_field(RunArgs, field, value, f"--set {text}")
+            continue
+        targets = [get_algorithm(scope).name] if scope else [
+            n for n in names if field in {f.name for f in dataclasses.fields(
+                get_algorithm(n).config_cls)}]
+        if scope and targets[0] not in sets:
+            raise StudyError(f"--set {text}: {scope} is not among --algos {names}")
+        if not targets:
+            raise StudyError(f"--set {text}: none of {names} has a field {field!r}")
+        for n in targets:
+            sets[n][field] = value
+    entries = tuple(build_entry(n, None, tuple(own[n]), sets[n],
+                                f"--algos {n}") for n in names)
+    return check_study(Study((DatasetSpec(None, dataset, env, stochastic),), entries,
+                             tuple(seeds), risk, steps, tuple(common), tuple(run.items())))
+
+
 def check_study(study: Study) -> Study:
     """Names unique and path-safe, seeds valid, risk and run fields valid."""
-    from mqncqr.risk import RiskMeasure
-    from mqncqr.train import SEED_LIMIT, RunArgs
-
     src = study.source
     if not study.datasets:
         raise StudyError(f"{src}: no datasets")
@@ -232,8 +277,6 @@ def check_study(study: Study) -> Study:
 
 def load_study(path: str | Path) -> Study:
     """Read and check a study file (TOML by its .toml suffix, else JSON)."""
-    from mqncqr.train import RunArgs
-
     path = Path(path)
     src = str(path)
     if not path.is_file():
