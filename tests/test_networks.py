@@ -397,6 +397,62 @@ def test_tanh_gaussian_log_prob_matches_numpy(seed):
     np.testing.assert_allclose(got, ref, rtol=1e-4, atol=2e-3)
 
 
+def test_tanh_gaussian_log_prob_with_eps_is_the_released_formula():
+    """eps > 0: log(1 - tanh(u)^2 + eps) as written (the released code's, eps 1e-6), which
+    bounds the correction where tanh saturates; eps = 0 is the exact one."""
+    rng = np.random.default_rng(0)
+    mean, log_std = rng.uniform(-2, 2, (6, 3)), rng.uniform(-3, 1, (6, 3))
+    u = np.concatenate([mean[:3] + np.exp(log_std[:3]) * rng.standard_normal((3, 3)),
+                        rng.uniform(3, 4, (3, 3))])  # the last: 1 - tanh^2 down to 1e-3
+    gauss = np.sum(norm.logpdf(u, mean, np.exp(log_std)), -1)
+    args = [jnp.asarray(x, jnp.float32) for x in (u, mean, log_std)]
+    got = np.asarray(tanh_gaussian_log_prob(*args, eps=1e-6))
+    np.testing.assert_allclose(got, gauss - np.sum(np.log(1 - np.tanh(u) ** 2 + 1e-6), -1),
+                               rtol=1e-5, atol=1e-4)
+    # saturated (u = 9: 1 - tanh^2 = 6e-8): the correction is at most -log(eps) per dimension
+    u, zero = jnp.full((1, 3), 9.0), jnp.zeros((1, 3))
+    exact, bounded = (float(tanh_gaussian_log_prob(u, zero, zero, eps=e)[0]) for e in (0, 1e-6))
+    gauss = 3 * norm.logpdf(9.0)
+    assert exact - gauss == pytest.approx(-3 * np.log(1 - np.tanh(9.0) ** 2), rel=1e-5)
+    assert bounded - gauss <= -3 * np.log(1e-6) + 1e-3
+
+
+def test_layer_norm_eps_reaches_every_layer_norm_of_a_critic(mqn_params):
+    """Critic(layer_norm_eps=...) sets the epsilon of the trunk's, the base's and the penalty
+    column's (`ColumnByRows`) LayerNorms: at a large epsilon each matches a NumPy LayerNorm
+    with it, where the default differs."""
+    eps = 0.5
+    params = jax.tree.map(lambda p: p[0], mqn_params)
+    critic = _critic(kind="mqn", layer_norm_eps=eps)
+    rng = np.random.default_rng(1)
+    obs, act = rng.standard_normal((4, OBS)), rng.uniform(-1, 1, (4, ACT))
+
+    def layer_norm(x, p, eps):
+        mu, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
+        return (x - mu) / np.sqrt(var + eps) * p["scale"] + p["bias"]
+
+    def dense(x, p):
+        return x @ np.asarray(p["kernel"]) + np.asarray(p["bias"])
+
+    p, x = jax.tree.map(np.asarray, params["params"]), np.concatenate([obs, act], -1)
+    for eps_used, net in ((eps, critic), (networks.LAYER_NORM_EPSILON, _critic(kind="mqn"))):
+        base = dense(np.maximum(layer_norm(dense(x, p["Dense_1"]), p["LayerNorm_0"], eps), 0),
+                     p["Dense_0"])[:, 0]
+        got = np.asarray(net.base_values(mqn_params, obs, act)[0])
+        assert np.allclose(got, base, rtol=1e-5, atol=1e-6) == (eps_used == eps)
+        psi = np.maximum(layer_norm(dense(x, p["QuantileTrunk_0"]["Dense_0"]),
+                                    p["QuantileTrunk_0"]["LayerNorm_0"], eps), 0)
+        got = np.asarray(net.module.apply(params, obs, act, method=lambda m, o, a: (
+            m.QuantileTrunk_0.state_action_features(o, a))))
+        assert np.allclose(got, psi, rtol=1e-5, atol=1e-5) == (eps_used == eps)
+    y = rng.standard_normal((4, params["params"]["QuantileTrunk_0"]["LayerNorm_2"][
+        "scale"].shape[0])).astype(np.float32)
+    by_rows = critic._column_parts().by_rows
+    assert by_rows.epsilon == eps
+    column = critic.module.apply(params, y, method=lambda m, y: m.column(y))
+    np.testing.assert_allclose(by_rows.forward(params, y)[0], column, rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.parametrize("num", [None, 7])
 def test_tanh_gaussian_sample_shapes_and_values(num):
     key = jax.random.key(3, impl="unsafe_rbg")

@@ -135,6 +135,29 @@ def test_presets_apply_in_order_and_reject_unknown():
         apply_presets(get_algorithm("cql").default_config(), ["hopper-medium-cvar0.1"])
 
 
+@pytest.mark.parametrize("order", [["released-code", "walker2d-medium-replay-cvar0.1"],
+                                   ["walker2d-medium-replay-cvar0.1", "released-code"]])
+def test_released_code_preset_ties_the_temperature_to_the_actor(order):
+    """The released code starts a learned temperature at 1 and steps it at the actor's rate
+    (alpha_lr None), whichever task row comes with it and in either order; a fixed one stays
+    at `alpha`; the defaults are untouched."""
+    from mqncqr.algos import mqn_cqr
+
+    default = get_algorithm("mqn-cqr").default_config()
+    config = apply_presets(default, order)
+    assert (config.alpha_init, config.alpha_lr, config.alpha, config.actor_lr) == (
+        1.0, None, default.alpha, 3e-6)
+    assert (config.layer_norm_eps, config.tanh_log_prob_eps, config.temperature_first) == (
+        1e-5, 1e-6, True)
+    assert (default.layer_norm_eps, default.tanh_log_prob_eps, default.alpha_init,
+            default.temperature_first) == (1e-6, 0.0, None, False)
+    state = mqn_cqr.init(config, 3, 2, jax.random.PRNGKey(0))
+    assert float(state.log_alpha) == 0.0
+    alpha_tx = mqn_cqr._optimizers(config)[2]  # one Adam step of a unit gradient: -lr
+    step, _ = alpha_tx.update(jax.numpy.ones(()), alpha_tx.init(jax.numpy.zeros(())))
+    assert float(step) == pytest.approx(-3e-6, rel=1e-4)
+
+
 def test_evaluate_command_reloads_the_checkpoint(tmp_path, capsys):
     _, summary = short_run(tmp_path, "ev", steps=50, risk="cvar:0.1")
     out = tmp_path / "ev"

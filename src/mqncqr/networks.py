@@ -38,7 +38,8 @@ FLAT_Q_ROWS = True
 # (`ColumnByRows`; -1% to +7% paired over five cases, docs/performance.md);
 # "autodiff" recomputes the column's forward and lets JAX differentiate it
 COLUMN_BACKWARD = "row-stats"
-# the trunk's LayerNorms (flax's default), which `ColumnByRows` reproduces by hand
+# the critics' LayerNorm epsilon by default (flax's; the released PyTorch code's is 1e-5: the
+# field `layer_norm_eps`), which `ColumnByRows` reproduces by hand
 LAYER_NORM_EPSILON = 1e-6
 # Critic.weighted_sum(window=True) on a full set: evaluate only the smallest window of
 # fractions, of N/8, N/4, N/2 or N, that holds every weighted column (True), or the whole set
@@ -149,14 +150,16 @@ class QuantileTrunk(nn.Module):
     hidden: int = 256
     embed_dim: int = 64
     matmul_dtype: str = "float32"  # of the three hidden layers, where the cost is
+    layer_norm_eps: float = LAYER_NORM_EPSILON
 
     def setup(self):
+        eps = self.layer_norm_eps
         self.Dense_0 = _dense(self.hidden, self.matmul_dtype)  # psi
-        self.LayerNorm_0 = nn.LayerNorm(epsilon=LAYER_NORM_EPSILON)
+        self.LayerNorm_0 = nn.LayerNorm(epsilon=eps)
         self.Dense_1 = _dense(self.hidden, self.matmul_dtype)  # phi
-        self.LayerNorm_1 = nn.LayerNorm(epsilon=LAYER_NORM_EPSILON)
+        self.LayerNorm_1 = nn.LayerNorm(epsilon=eps)
         self.Dense_2 = _dense(self.hidden, self.matmul_dtype, "mix")  # the product's layer
-        self.LayerNorm_2 = nn.LayerNorm(epsilon=LAYER_NORM_EPSILON)
+        self.LayerNorm_2 = nn.LayerNorm(epsilon=eps)
         self.Dense_3 = _dense(1)
 
     def state_action_features(self, obs, act):  # obs [..., S], act [..., A] -> psi [..., H]
@@ -190,9 +193,11 @@ class IQNCritic(nn.Module):
     hidden: int = 256
     embed_dim: int = 64
     matmul_dtype: str = "float32"
+    layer_norm_eps: float = LAYER_NORM_EPSILON
 
     def setup(self):
-        self.QuantileTrunk_0 = QuantileTrunk(self.hidden, self.embed_dim, self.matmul_dtype)
+        self.QuantileTrunk_0 = QuantileTrunk(self.hidden, self.embed_dim, self.matmul_dtype,
+                                             self.layer_norm_eps)
 
     def column(self, y):  # mixed features [..., H] -> [...] (an IQN's quantile itself)
         return self.QuantileTrunk_0.finish(y)
@@ -243,12 +248,14 @@ class MQNCritic(nn.Module):
     gap_scale: float = 32.0
     nonneg: str = "softplus"
     matmul_dtype: str = "float32"
+    layer_norm_eps: float = LAYER_NORM_EPSILON
 
     def setup(self):
-        self.QuantileTrunk_0 = QuantileTrunk(self.hidden, self.embed_dim, self.matmul_dtype)
+        self.QuantileTrunk_0 = QuantileTrunk(self.hidden, self.embed_dim, self.matmul_dtype,
+                                             self.layer_norm_eps)
         # the base value b(s, a); names as the compact form gave them (output layer first)
         self.Dense_0 = _dense(1)
-        self.LayerNorm_0 = nn.LayerNorm()
+        self.LayerNorm_0 = nn.LayerNorm(epsilon=self.layer_norm_eps)
         self.Dense_1 = _dense(self.hidden)
 
     def column(self, y):  # mixed features [..., H] -> [...] non-negative gaps
@@ -316,6 +323,7 @@ class Critic:
     kind: `mqn` or `iqn`. `grid_size` is the number of quadrature cells used to read an MQN
     with `width` weighting at fractions that do not cover (0, 1). `batch_blocks` > 1 lets
     :meth:`quantiles` evaluate the leading batch axis in up to that many blocks.
+    `layer_norm_eps`: the epsilon of every LayerNorm (flax's 1e-6 by default).
     """
 
     kind: str = "mqn"
@@ -328,15 +336,16 @@ class Critic:
     grid_size: int = 8
     matmul_dtype: str = "float32"
     batch_blocks: int = 1
+    layer_norm_eps: float = LAYER_NORM_EPSILON
 
     @property
     def module(self) -> nn.Module:
         if self.kind == "iqn":
-            return IQNCritic(self.hidden, self.embed_dim, self.matmul_dtype)
+            return IQNCritic(self.hidden, self.embed_dim, self.matmul_dtype, self.layer_norm_eps)
         if self.kind == "mqn":
             return MQNCritic(
                 self.hidden, self.embed_dim, self.anchor, self.gap_weight, self.gap_scale,
-                self.nonneg, self.matmul_dtype,
+                self.nonneg, self.matmul_dtype, self.layer_norm_eps,
             )
         raise ValueError(f"unknown critic kind {self.kind!r}; choose 'mqn' or 'iqn'")
 
@@ -597,7 +606,7 @@ class Critic:
                 p, s, t, method=lambda m, s, t: m.QuantileTrunk_0.mix_at(s, t)),
             column=lambda p, y: module.apply(p, y, method=lambda m, y: m.column(y)),
             reduce=reduce, blocks=blocks, hidden=self.hidden,
-            by_rows=ColumnByRows(self.nonneg if self.kind == "mqn" else None)
+            by_rows=ColumnByRows(self.nonneg if self.kind == "mqn" else None, self.layer_norm_eps)
             if COLUMN_BACKWARD == "row-stats" else None)
 
 
@@ -707,6 +716,7 @@ class ColumnByRows:
     """
 
     nonneg: str | None
+    epsilon: float = LAYER_NORM_EPSILON  # of LayerNorm_2, the critic's `layer_norm_eps`
 
     @staticmethod
     def _leaves(params):  # -> gamma [H], beta [H], w [H], b []
@@ -718,7 +728,7 @@ class ColumnByRows:
         gamma, beta, w, b = self._leaves(params)
         mu = jnp.mean(y, axis=-1)  # [...]
         var = jnp.maximum(0.0, jnp.mean(y * y, axis=-1) - mu * mu)  # flax's fast variance
-        rstd = jax.lax.rsqrt(var + LAYER_NORM_EPSILON)
+        rstd = jax.lax.rsqrt(var + self.epsilon)
         n = (y - mu[..., None]) * rstd[..., None]  # [..., H]
         a = n * gamma + beta
         mask = a > 0
@@ -933,25 +943,33 @@ class TanhGaussianActor(nn.Module):
         return mean, log_std
 
 
-def tanh_gaussian_sample(key, mean, log_std, num: int | None = None):
-    """Reparameterised a = tanh(mean + std * eps) and log pi(a), with the tanh correction.
+def tanh_gaussian_sample(key, mean, log_std, num: int | None = None, eps: float = 0.0):
+    """Reparameterised a = tanh(mean + std * noise) and log pi(a), with the tanh correction.
 
-    mean, log_std: [..., A]. With `num`, draws that many actions per input.
-    Returns action [..., (num,) A], log_prob [..., (num,)].
+    mean, log_std: [..., A]. With `num`, draws that many actions per input. eps: see
+    `tanh_gaussian_log_prob`. Returns action [..., (num,) A], log_prob [..., (num,)].
     """
     if num is not None:
         shape = mean.shape[:-1] + (num, mean.shape[-1])
         mean = jnp.broadcast_to(mean[..., None, :], shape)  # [..., M, A]
         log_std = jnp.broadcast_to(log_std[..., None, :], shape)
     u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
-    return jnp.tanh(u), tanh_gaussian_log_prob(u, mean, log_std)
+    return jnp.tanh(u), tanh_gaussian_log_prob(u, mean, log_std, eps)
 
 
-def tanh_gaussian_log_prob(u, mean, log_std):
-    """log pi(tanh(u)) for pre-tanh sample u. -> [...]"""
+def tanh_gaussian_log_prob(u, mean, log_std, eps: float = 0.0):
+    """log pi(tanh(u)) = sum_A [log N(u; mean, std) - log(1 - tanh(u)^2)] for pre-tanh sample
+    u [..., A] -> [...].
+
+    eps = 0: log(1 - tanh(u)^2) exactly, written stably as 2 (log 2 - u - softplus(-2u)).
+    eps > 0: log(1 - tanh(u)^2 + eps) as written, the released code's (and SAC
+    implementations') form, 1e-6 there: it bounds the correction where tanh saturates.
+    """
     gauss = -0.5 * ((u - mean) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
-    # log(1 - tanh(u)^2) written stably as 2 (log 2 - u - softplus(-2u))
-    log_det = 2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u))
+    if eps > 0:
+        log_det = jnp.log(1.0 - jnp.square(jnp.tanh(u)) + eps)
+    else:
+        log_det = 2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u))
     return jnp.sum(gauss - log_det, axis=-1)
 
 

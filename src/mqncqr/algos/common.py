@@ -17,20 +17,23 @@ def soft_update(target, online, rate: float):
     return jax.tree.map(lambda t, o: (1.0 - rate) * t + rate * o, target, online)
 
 
-def cql_penalty_actions(key, actor: TanhGaussianActor, actor_params, obs, next_obs, m: int):
+def cql_penalty_actions(key, actor: TanhGaussianActor, actor_params, obs, next_obs, m: int,
+                        eps: float = 0.0):
     """The 3M actions per state of the CQL(H) penalty (SPEC 2.4) and their log-densities.
 
     M uniform in [-1, 1]^A (log q = -A log 2), M from pi(.|s), M from pi(.|s'), all to be
-    evaluated at s. Returns action [B, 3M, A] and log q [B, 3M], both without gradient.
+    evaluated at s (eps: `networks.tanh_gaussian_log_prob`'s). Returns action [B, 3M, A] and
+    log q [B, 3M], both without gradient.
     """
     batch_size, act_dim = obs.shape[0], actor.act_dim
     uniform_key, pi_key, next_key = jax.random.split(key, 3)
     random_action = jax.random.uniform(uniform_key, (batch_size, m, act_dim), minval=-1,
                                        maxval=1)  # [B, M, A]
     random_logq = jnp.full((batch_size, m), -act_dim * math.log(2.0))  # [B, M]
-    pi_action, pi_logp = tanh_gaussian_sample(pi_key, *actor.apply(actor_params, obs), num=m)
+    pi_action, pi_logp = tanh_gaussian_sample(pi_key, *actor.apply(actor_params, obs), num=m,
+                                              eps=eps)
     next_action, next_logp = tanh_gaussian_sample(next_key, *actor.apply(actor_params, next_obs),
-                                                  num=m)
+                                                  num=m, eps=eps)
     action = jnp.concatenate([random_action, pi_action, next_action], axis=1)  # [B, 3M, A]
     logq = jnp.concatenate([random_logq, pi_logp, next_logp], axis=1)  # [B, 3M]
     return jax.lax.stop_gradient(action), jax.lax.stop_gradient(logq)

@@ -72,8 +72,15 @@ class MQNCQRConfig:
     """Critic hidden width H."""
     embed_dim: int = 64
     """Cosine embedding size E of the fraction features."""
+    layer_norm_eps: float = 1e-6
+    """Epsilon of the critics' LayerNorms: flax's 1e-6 (default) or PyTorch's 1e-5 (released
+    code)."""
     actor_hidden: int = 256
     """Actor hidden width (two layers)."""
+    tanh_log_prob_eps: float = 0.0
+    """The tanh correction of the actor's log-probabilities (SPEC 2.5): 0 computes
+    log(1 - tanh(u)^2) exactly (default); > 0 computes log(1 - tanh(u)^2 + eps) as the
+    released code does, with 1e-6 (`networks.tanh_gaussian_log_prob`)."""
     n_quantiles: int = 32
     """N: fractions per sample for the prediction."""
     n_target_quantiles: int = 32
@@ -126,9 +133,18 @@ class MQNCQRConfig:
     learn_alpha: bool = True
     """Learn the entropy temperature (else keep it fixed at `alpha`)."""
     alpha: float = 0.2
-    """Entropy temperature: the fixed value, or the initial value when learned."""
-    alpha_lr: float = 3e-4
-    """Adam learning rate of log alpha."""
+    """Entropy temperature: the fixed value, and the initial value when learned unless
+    `alpha_init` is set."""
+    alpha_init: float | None = None
+    """Initial value of the learned temperature; None: `alpha`. (The released code starts a
+    learned one at 1, log alpha 0, and keeps a fixed one at 0.2.)"""
+    alpha_lr: float | None = 3e-4
+    """Adam learning rate of log alpha; None: the actor's `actor_lr` (the released code's
+    choice; the constant rate, without the actor's decay)."""
+    temperature_first: bool = False
+    """Learned temperature: step it first, from the log-probabilities of the actor's sample,
+    and use the new alpha in this update's TD target and actor loss (released code); off
+    (default): both use the alpha the update starts with, and the step comes last."""
     target_entropy: float | None = None
     """Target entropy of the learned temperature; None means -|A|."""
     backup_entropy: bool = True
@@ -188,11 +204,13 @@ class MQNCQRConfig:
                                    "n_target_quantiles", "n_risk_quantiles", "batch_size",
                                    "num_penalty_actions", "grid_size", "penalty_chunks",
                                    "penalty_batch_blocks", "critic_batch_blocks"),
-                     positive=("critic_lr", "actor_lr", "lagrange_lr", "alpha_lr", "gap_scale",
-                               "kappa", "alpha"),
+                     positive=("critic_lr", "actor_lr", "lagrange_lr", "gap_scale", "kappa",
+                               "alpha", "layer_norm_eps")
+                     + tuple(name for name in ("alpha_lr", "alpha_init")
+                             if getattr(self, name) is not None),
                      unit=("gamma",), rates=("target_update_rate",),
                      nonnegative=("min_z_weight", "actor_lr_decay_start",
-                                  "actor_lr_decay_steps"))
+                                  "actor_lr_decay_steps", "tanh_log_prob_eps"))
         RiskMeasure.parse(self.risk)
         if self.penalty == "location" and self.critic != "mqn":
             raise FieldError("penalty", self.penalty, "needs critic='mqn' (its base value b(s, "
@@ -208,7 +226,8 @@ class MQNCQRConfig:
     @property
     def critic_net(self) -> Critic:
         return Critic(self.critic, self.hidden, self.embed_dim, self.anchor, self.gap_weight,
-                      self.gap_scale, self.nonneg, self.grid_size, self.matmul_dtype)
+                      self.gap_scale, self.nonneg, self.grid_size, self.matmul_dtype,
+                      layer_norm_eps=self.layer_norm_eps)
 
 
 @struct.dataclass
@@ -240,8 +259,9 @@ def actor_learning_rate(config: MQNCQRConfig):
 
 
 def _optimizers(config: MQNCQRConfig):
+    alpha_lr = config.actor_lr if config.alpha_lr is None else config.alpha_lr
     return (optax.adam(actor_learning_rate(config)), optax.adam(config.critic_lr),
-            optax.adam(config.alpha_lr), optax.adam(config.lagrange_lr))
+            optax.adam(alpha_lr), optax.adam(config.lagrange_lr))
 
 
 def init(config: MQNCQRConfig, obs_dim: int, act_dim: int, key) -> TrainState:
@@ -252,7 +272,8 @@ def init(config: MQNCQRConfig, obs_dim: int, act_dim: int, key) -> TrainState:
     actor_params = actor.init(actor_key, jnp.zeros((1, obs_dim)))
     critic_params = config.critic_net.init(critic_key, obs_dim, act_dim, ensemble=2)
     actor_tx, critic_tx, alpha_tx, lagrange_tx = _optimizers(config)
-    log_alpha = jnp.asarray(math.log(config.alpha), jnp.float32)
+    alpha = config.alpha if config.alpha_init is None else config.alpha_init
+    log_alpha = jnp.asarray(math.log(alpha), jnp.float32)
     log_alpha_prime = jnp.asarray(0.0, jnp.float32)
     copy = lambda tree: jax.tree.map(jnp.array, tree)  # noqa: E731
     return TrainState(
@@ -568,7 +589,16 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
     risk = RiskMeasure.parse(config.risk)
     actor_tx, critic_tx, alpha_tx, lagrange_tx = _optimizers(config)
     keys = jax.random.split(key, 10)
-    alpha = jnp.exp(state.log_alpha) if config.learn_alpha else jnp.asarray(config.alpha)
+    eps = config.tanh_log_prob_eps
+
+    # ---- entropy temperature: stepped here with `temperature_first`, else after the actor ----
+    log_alpha, alpha_opt = state.log_alpha, state.alpha_opt
+    if config.learn_alpha and config.temperature_first:  # the actor loss's sample (keys[7])
+        _, logp = tanh_gaussian_sample(keys[7], *actor.apply(state.actor_params, batch.obs),
+                                       eps=eps)
+        log_alpha, alpha_opt = temperature_step(log_alpha, alpha_opt, alpha_tx, logp,
+                                                target_entropy_of(config, act_dim))
+    alpha = jnp.exp(log_alpha) if config.learn_alpha else jnp.asarray(config.alpha)
 
     # ---- TD target (eq. 18): min over the twin target critics, per fraction ----
     # (named scopes label each pass in profiles: scripts/trace_update.py; the prediction and
@@ -579,8 +609,8 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
                             config.n_target_quantiles)
     policy = state.target_actor_params if config.target_policy else state.actor_params
     with jax.named_scope("td_target"):
-        next_action, next_logp = tanh_gaussian_sample(keys[2],
-                                                      *actor.apply(policy, batch.next_obs))
+        next_action, next_logp = tanh_gaussian_sample(
+            keys[2], *actor.apply(policy, batch.next_obs), eps=eps)
         z_next = in_blocks.quantiles(state.target_critic_params, batch.next_obs, next_action,
                                      targ)
     z_next = jnp.min(z_next, axis=0)  # [B, N']
@@ -593,10 +623,10 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
     if config.penalty in ("cql", "location"):
         ood_action, ood_logq = cql_penalty_actions(
             keys[3], actor, state.actor_params, batch.obs, batch.next_obs,
-            config.num_penalty_actions)  # [B, 3M, A], [B, 3M]
+            config.num_penalty_actions, eps)  # [B, 3M, A], [B, 3M]
     else:
         ood_action, _ = tanh_gaussian_sample(
-            keys[4], *actor.apply(state.actor_params, batch.obs), num=1)  # [B, 1, A]
+            keys[4], *actor.apply(state.actor_params, batch.obs), num=1, eps=eps)  # [B, 1, A]
         ood_action = jax.lax.stop_gradient(ood_action)
         ood_logq = jnp.zeros(ood_action.shape[:2])
     ood_fractions, ood_index = penalty_fraction(config, keys[6], pred, ood_action.shape[:2])
@@ -623,7 +653,7 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
 
     def actor_loss_fn(actor_params):
         action, logp = tanh_gaussian_sample(keys[7], *rows_apply(
-            actor.apply, actor_params, batch.obs))
+            actor.apply, actor_params, batch.obs), eps=eps)
         with jax.named_scope("actor_risk"):
             value = actor_risk_sum(config, critic, critic_params, batch.obs, action, risk_at,
                                    risk_weights) / batch_size  # mean_s min_k rho(Z_k(s, a))
@@ -634,9 +664,8 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
     actor_updates, actor_opt = actor_tx.update(actor_grads, state.actor_opt, state.actor_params)
     actor_params = optax.apply_updates(state.actor_params, actor_updates)
 
-    # ---- entropy temperature ----
-    log_alpha, alpha_opt = state.log_alpha, state.alpha_opt
-    if config.learn_alpha:
+    # ---- entropy temperature (unless stepped first) ----
+    if config.learn_alpha and not config.temperature_first:
         log_alpha, alpha_opt = temperature_step(log_alpha, alpha_opt, alpha_tx, logp,
                                                 target_entropy_of(config, act_dim))
 

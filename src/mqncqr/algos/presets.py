@@ -1,8 +1,14 @@
 """Named presets: overrides applied on top of an algorithm's defaults, in order.
 
 * `released`: the authors' MQN (bottom anchor, count weighting, ReLU gaps).
-* `released-code`: everything the released code does differently (its MQN, a soft-updated
-  target policy, clipped CVaR weights, target entropy -3).
+* `released-code`: everything the released code (`distributional/wcql.py` of
+  Baichenjia/MQN-offline) does differently: its MQN, a soft-updated target policy, clipped
+  CVaR weights, target entropy -3, PyTorch's LayerNorm epsilon 1e-5, log(1 - tanh(u)^2 + 1e-6)
+  in the actor's log-probabilities, and a learned temperature that starts at 1, is stepped
+  first in each update and learns at the actor's rate (`alpha_lr` None: the `actor_lr` of
+  whichever per-task preset comes with it; a fixed one stays 0.2). One update of it agrees
+  with the released code's given the same weights and draws
+  (tests/test_released_crosscheck.py, scripts/released_crosscheck.py).
 * `{env}-{level}-neutral` / `{env}-{level}-cvar0.1`: SPEC 2.6, the per-task settings behind
   the paper's tables (min_z_weight, Lagrange threshold, actor lr, learned temperature).
 * `mujoco-cpu`: the study protocol for MuJoCo dataset files on a 2-core CPU (small widths,
@@ -16,7 +22,9 @@ from __future__ import annotations
 import dataclasses
 
 RELEASED = dict(anchor="bottom", gap_weight="count", nonneg="relu")
-RELEASED_CODE = dict(RELEASED, target_policy=True, released_cvar_clip=True, target_entropy=-3.0)
+RELEASED_CODE = dict(RELEASED, target_policy=True, released_cvar_clip=True, target_entropy=-3.0,
+                     layer_norm_eps=1e-5, tanh_log_prob_eps=1e-6, alpha_init=1.0,
+                     alpha_lr=None, temperature_first=True)
 
 # (min_z_weight, lagrange threshold (-1 = none), actor lr, learned entropy), SPEC 2.6
 PAPER_TASKS = {
@@ -50,9 +58,13 @@ def _task_presets() -> dict:
 
 # The CPU-scale protocol of the stochastic-MuJoCo study (docs/stochastic_mujoco.md, where
 # its cost is measured): one cell of 3 vmapped seeds in about 45 minutes on 2 cores.
-MUJOCO_CPU = dict(hidden=64, actor_hidden=64, n_quantiles=8, n_target_quantiles=8,
+# Target networks move 4x faster than the paper's 5e-3: with 40x fewer updates the critic's
+# values must still propagate over the horizon (with 5e-3, CQL's Q was still rising at the
+# end and its policy collapsed: the first gate, docs/stochastic_mujoco.md)
+MUJOCO_CPU = dict(hidden=64, actor_hidden=256, n_quantiles=8, n_target_quantiles=8,
                   n_risk_quantiles=8, num_penalty_actions=3, grid_size=2, batch_size=256,
-                  actor_lr=1e-4, vae_hidden=(256, 256), perturb_hidden=(64, 64))
+                  actor_lr=1e-4, target_update_rate=0.02, vae_hidden=(256, 256),
+                  perturb_hidden=(64, 64))
 PRESETS = {"released": RELEASED, "released-code": RELEASED_CODE, **_task_presets(),
            "mujoco-cpu": MUJOCO_CPU}
 # presets applied to the fields a config has (a protocol for every algorithm), not refused
