@@ -10,6 +10,15 @@ RESULTS=docs/results/stochastic_mujoco
 python scripts/make_datasets.py --only hopper-medium --no-progress
 mqncqr compare --study studies/hopper_medium_gate.toml --out runs/gate --no-progress
 python scripts/export_study.py runs/gate "$RESULTS/gate"
+# the table only under a protocol that passed: CQL at least BC's normalized mean
+python - <<'EOF'
+import json, sys
+rows = {r["label"]: r["normalized_mean"]["mean"] for r in
+        json.load(open("runs/gate/results.json"))["rows"]}
+if rows["cql"] < rows["bc"]:
+    sys.exit(f"the gate failed (CQL {rows['cql']:.1f} < BC {rows['bc']:.1f} normalized): "
+             "grow the protocol first (docs/stochastic_mujoco.md)")
+EOF
 
 cells=(hopper-medium/mqn-cqr hopper-medium/cql)
 for cell in "${cells[@]}"; do
