@@ -13,6 +13,7 @@ import dataclasses
 import functools
 import glob
 import hashlib
+import json
 import os
 import signal
 import sys
@@ -325,7 +326,7 @@ class RunDirLock:
                 self.out.mkdir(parents=True, exist_ok=True)
             fd = os.open(self.out / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as err:
-            raise ValueError(f"cannot create the run directory {self.out}: "
+            raise ValueError(f"cannot create output directory {self.out}: "
                              f"{err.strerror}") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -800,13 +801,20 @@ def read_run_config(run_dir: str | Path):
     config_path = Path(run_dir) / "config.json"
     if not config_path.is_file():
         raise ValueError(f"{config_path} not found: is {run_dir} a run directory?")
-    saved = read_json(config_path)
+    saved = _read_configuration_json(config_path)
     algo, config, run = _configuration_of(saved, str(config_path))
     try:
         dims = saved["dataset"]["obs_dim"], saved["dataset"]["act_dim"]
     except (KeyError, TypeError) as err:
         raise ValueError(f"{config_path} is malformed: {err}") from None
     return algo, config, run, dims
+
+
+def _read_configuration_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path} is malformed: {err}") from None
 
 
 def _configuration_of(saved: dict, source: str):
@@ -839,7 +847,7 @@ def read_config_file(path: str | Path):
         path = path / "config.json"
     if not path.is_file():
         raise ValueError(f"--config {path}: no such file")
-    return _configuration_of(read_json(path), str(path))
+    return _configuration_of(_read_configuration_json(path), str(path))
 
 
 def preset_configuration(name: str, algo_name: str = "mqn-cqr") -> dict:
