@@ -283,6 +283,16 @@ def _injected(torch, ptu, draws: dict, sizes: dict = SIZES):
         raise RuntimeError("the release drew random numbers this script did not feed it")
 
 
+def _recording(fn, sink: list):
+    """`fn`, appending each of its outputs to `sink`."""
+    def recorded(*args, **kwargs):
+        out = fn(*args, **kwargs)
+        sink.append(out)
+        return out
+
+    return recorded
+
+
 def _grads(params) -> dict:
     return {name: p.grad.detach().numpy().copy() for name, p in params}
 
@@ -322,14 +332,7 @@ def _run(torch, ptu, agent, draws: dict, sizes: dict, dtype) -> dict:
         return loss
 
     agent.zf_criterion = recorded_criterion
-    get_values = agent._get_tensor_values
-
-    def recorded_values(*args, **kwargs):
-        values = get_values(*args, **kwargs)
-        rec["penalty"].append(values)
-        return values
-
-    agent._get_tensor_values = recorded_values
+    agent._get_tensor_values = _recording(agent._get_tensor_values, rec["penalty"])
     for net in ("policy", "target_policy"):
         sample = getattr(agent, net).sample
 
@@ -361,13 +364,7 @@ def _run(torch, ptu, agent, draws: dict, sizes: dict, dtype) -> dict:
             return step(*args, **kwargs)
 
         optimizer.step = recorded_step
-    logsumexp = torch.logsumexp
-
-    def recorded_logsumexp(*args, **kwargs):
-        out = logsumexp(*args, **kwargs)
-        rec["logsumexp"].append(out)
-        return out
-
+    recorded_logsumexp = _recording(torch.logsumexp, rec["logsumexp"])
     memory = (draws["inputs/obs"], draws["inputs/actions"], draws["inputs/rewards"],
               draws["inputs/next_obs"], 1.0 - draws["inputs/dones"])
     with _injected(torch, ptu, draws, sizes), _patched(torch, "logsumexp", recorded_logsumexp), \
