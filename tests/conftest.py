@@ -14,6 +14,7 @@ import shutil
 import tempfile
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -194,3 +195,18 @@ def assert_one_line_error(code, err, *needles):
     assert len(err.strip().splitlines()) == 1, err
     for needle in needles:
         assert needle in err, err
+
+
+def random_batch(seed: int, batch: int = 8, obs_dim: int = 3, act_dim: int = 2,
+                 action_bound: float = 1.0):
+    """A minibatch of Gaussian states, uniform actions in +-action_bound, Gaussian rewards and
+    20% terminal transitions, from one seed."""
+    from mqncqr.data.dataset import Batch
+
+    rng = np.random.default_rng(seed)
+    return Batch(obs=jnp.asarray(rng.normal(size=(batch, obs_dim)), jnp.float32),
+                 actions=jnp.asarray(rng.uniform(-action_bound, action_bound, (batch, act_dim)),
+                                     jnp.float32),
+                 rewards=jnp.asarray(rng.normal(size=batch), jnp.float32),
+                 next_obs=jnp.asarray(rng.normal(size=(batch, obs_dim)), jnp.float32),
+                 dones=jnp.asarray(rng.uniform(size=batch) < 0.2, jnp.float32))

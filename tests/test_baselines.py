@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import random_batch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -121,12 +122,7 @@ TINY_ORAAC = dict(hidden=16, embed_dim=8, n_quantiles=8, n_target_quantiles=8,
 
 
 def _batch(seed: int) -> Batch:
-    rng = np.random.default_rng(seed)
-    return Batch(obs=jnp.asarray(rng.normal(size=(BATCH, OBS_DIM)), jnp.float32),
-                 actions=jnp.asarray(rng.uniform(-1, 1, (BATCH, ACT_DIM)), jnp.float32),
-                 rewards=jnp.asarray(rng.normal(size=BATCH), jnp.float32),
-                 next_obs=jnp.asarray(rng.normal(size=(BATCH, OBS_DIM)), jnp.float32),
-                 dones=jnp.asarray(rng.uniform(size=BATCH) < 0.2, jnp.float32))
+    return random_batch(seed, BATCH, OBS_DIM, ACT_DIM)
 
 
 def _changed(a, b) -> bool:

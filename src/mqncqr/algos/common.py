@@ -9,7 +9,11 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mqncqr.networks import TanhGaussianActor, tanh_gaussian_sample
+from mqncqr.networks import (
+    TanhGaussianActor,
+    tanh_gaussian_log_prob_of_action,
+    tanh_gaussian_sample,
+)
 
 
 def soft_update(target, online, rate: float):
@@ -47,6 +51,24 @@ def temperature_step(log_alpha, alpha_opt, tx: optax.GradientTransformation, log
     grad = jax.grad(lambda la: -jnp.mean(la * entropy_gap))(log_alpha)
     update, alpha_opt = tx.update(grad, alpha_opt)
     return optax.apply_updates(log_alpha, update), alpha_opt
+
+
+def warm_start_actor_loss(step, warmup_steps: int, entropy_cost, objective, mean, log_std,
+                          actions):
+    """The actor's loss with the optional behaviour-cloning warm start of CQL and the
+    authors' release (`policy_eval_start` with `use_bc` there): for the first `warmup_steps`
+    updates the critic's objective is replaced by the log-likelihood of the dataset actions.
+
+    step: the update's index (before it); entropy_cost: mean alpha log pi of the actor's own
+    sample; objective: the critic's value it maximises (mean over states); mean, log_std
+    [B, A]: the actor's output at the batch's states; actions [B, A]: the dataset's.
+    warmup_steps = 0 leaves entropy_cost - objective untouched.
+    """
+    loss = entropy_cost - objective
+    if warmup_steps <= 0:
+        return loss
+    log_likelihood = jnp.mean(tanh_gaussian_log_prob_of_action(actions, mean, log_std))
+    return jnp.where(step < warmup_steps, entropy_cost - log_likelihood, loss)
 
 
 def target_entropy_of(config, act_dim: int) -> float:

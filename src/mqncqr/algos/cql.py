@@ -20,6 +20,7 @@ from mqncqr.algos.common import (
     soft_update,
     target_entropy_of,
     temperature_step,
+    warm_start_actor_loss,
 )
 from mqncqr.algos.mqn_cqr import TrainState
 from mqncqr.data.dataset import Batch
@@ -74,6 +75,9 @@ class CQLConfig:
     """Target entropy of the learned temperature; None means -|A|."""
     backup_entropy: bool = True
     """Subtract alpha log pi(a'|s') in the TD target (soft Q-learning)."""
+    bc_warmup_steps: int = 0
+    """Updates at the start in which the actor clones the dataset's actions instead of
+    maximising Q (CQL's `policy_eval_start`; 0 = none)."""
     diagnostics_batch: int = 32
     """Samples of each minibatch used for Q of data vs random actions (0 turns them off)."""
 
@@ -83,7 +87,7 @@ class CQLConfig:
                                    "num_penalty_actions"),
                      positive=("critic_lr", "actor_lr", "lagrange_lr", "alpha_lr", "alpha"),
                      unit=("gamma",), rates=("target_update_rate",),
-                     nonnegative=("min_z_weight",))
+                     nonnegative=("min_z_weight", "bc_warmup_steps"))
 
     @property
     def q_net(self) -> ScalarQ:
@@ -176,9 +180,12 @@ def update(config: CQLConfig, state: TrainState, batch: Batch, key):
 
     # ---- actor (SAC): maximise min_k Q_k(s, a) minus the entropy cost ----
     def actor_loss_fn(actor_params):
-        action, logp = tanh_gaussian_sample(keys[2], *actor.apply(actor_params, batch.obs))
-        q_pi = jnp.min(ensemble_apply(q_net, q_params, batch.obs, action), axis=0)  # [B]
-        return jnp.mean(alpha * logp - q_pi), (logp, jnp.mean(q_pi))
+        mean, log_std = actor.apply(actor_params, batch.obs)  # [B, A] each
+        action, logp = tanh_gaussian_sample(keys[2], mean, log_std)
+        q_pi = jnp.mean(jnp.min(ensemble_apply(q_net, q_params, batch.obs, action), axis=0))
+        loss = warm_start_actor_loss(state.step, config.bc_warmup_steps, jnp.mean(alpha * logp),
+                                     q_pi, mean, log_std, batch.actions)
+        return loss, (logp, q_pi)
 
     (actor_loss, (logp, q_policy)), actor_grads = jax.value_and_grad(
         actor_loss_fn, has_aux=True)(state.actor_params)

@@ -21,6 +21,7 @@ from mqncqr.algos.common import (
     soft_update,
     target_entropy_of,
     temperature_step,
+    warm_start_actor_loss,
 )
 from mqncqr.blocks import block_sum, merge_blocks, replicated_rows, rows_apply, split_blocks
 from mqncqr.data.dataset import Batch
@@ -151,6 +152,9 @@ class MQNCQRConfig:
     """Subtract alpha log pi(a'|s') in the TD target (eq. 18). Off, the critic learns the
     distribution of the return itself; on an episodic task the soft bonus can make never
     reaching a terminal goal worth more than reaching it (measured on PointMass)."""
+    bc_warmup_steps: int = 0
+    """Updates at the start in which the actor clones the dataset's actions instead of
+    maximising the risk of Z (the release's `use_bc` with `policy_eval_start`; 0 = none)."""
     diagnostics_batch: int = 32
     """Samples of each minibatch used for the SPEC 5 diagnostics (0 turns them off)."""
     penalty_by_fraction: bool = True
@@ -210,7 +214,8 @@ class MQNCQRConfig:
                              if getattr(self, name) is not None),
                      unit=("gamma",), rates=("target_update_rate",),
                      nonnegative=("min_z_weight", "actor_lr_decay_start",
-                                  "actor_lr_decay_steps", "tanh_log_prob_eps"))
+                                  "actor_lr_decay_steps", "tanh_log_prob_eps",
+                                  "bc_warmup_steps"))
         RiskMeasure.parse(self.risk)
         if self.penalty == "location" and self.critic != "mqn":
             raise FieldError("penalty", self.penalty, "needs critic='mqn' (its base value b(s, "
@@ -652,12 +657,14 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
                                            config.released_cvar_clip)  # [B, K], [B, K]
 
     def actor_loss_fn(actor_params):
-        action, logp = tanh_gaussian_sample(keys[7], *rows_apply(
-            actor.apply, actor_params, batch.obs), eps=eps)
+        mean, log_std = rows_apply(actor.apply, actor_params, batch.obs)  # [B, A] each
+        action, logp = tanh_gaussian_sample(keys[7], mean, log_std, eps=eps)
         with jax.named_scope("actor_risk"):
             value = actor_risk_sum(config, critic, critic_params, batch.obs, action, risk_at,
                                    risk_weights) / batch_size  # mean_s min_k rho(Z_k(s, a))
-        return jnp.mean(alpha * logp) - value, (logp, value)
+        loss = warm_start_actor_loss(state.step, config.bc_warmup_steps, jnp.mean(alpha * logp),
+                                     value, mean, log_std, batch.actions)
+        return loss, (logp, value)
 
     (actor_loss, (logp, risk_value)), actor_grads = jax.value_and_grad(
         actor_loss_fn, has_aux=True)(state.actor_params)
