@@ -26,6 +26,7 @@ USAGE = """usage: mqncqr COMMAND [options]
 commands:
   train      train an algorithm on a dataset (no arguments: the built-in default)
   evaluate   evaluate a finished run's policy, writing RUN_DIR/evaluation.json
+  export     a run's policy as a file that loads with NumPy alone (RUN_DIR/policy.npz)
   compare    every algorithm on every seed, then one results table and figure
   plot       figures of one or several runs (learning curves, returns, quantiles)
   presets    list the named hyperparameter presets
@@ -440,6 +441,26 @@ def cmd_evaluate(argv: list[str]) -> int:
     return 0
 
 
+def cmd_export(argv: list[str]) -> int:
+    from mqncqr.export import export_run
+
+    parser = _Parser(prog="mqncqr export", description="Write a run's evaluation policy as a "
+                     "versioned .npz file that `mqncqr.policy_file.load_policy` reads with "
+                     "NumPy alone (no JAX); its actions equal `mqncqr evaluate`'s.")
+    parser.add_argument("run_dir", help="a run directory written by `mqncqr train`")
+    parser.add_argument("--out", help="the file to write (default RUN_DIR/policy.npz)")
+    parser.add_argument("--checkpoint", default="last", choices=("last", "best"),
+                        help="which checkpoint, as for `mqncqr evaluate`")
+    parser.add_argument("--stochastic", action="store_true",
+                        help="also the stochastic policy, for `policy.sample(obs, rng)`")
+    args = parser.parse_args(argv)
+    path, info = export_run(args.run_dir, args.out, args.checkpoint, args.stochastic)
+    heads = "deterministic and stochastic" if args.stochastic else "deterministic"
+    print(f"wrote {path}: {info['algorithm']} policy ({heads}) of checkpoints/"
+          f"{args.checkpoint}.msgpack at step {info['checkpoint']['step']}")
+    return 0
+
+
 def cmd_plot(argv: list[str]) -> int:
     from mqncqr.plots import plot_runs
 
@@ -641,7 +662,8 @@ def cmd_datasets(argv: list[str]) -> int:
 
 COMMANDS = {"train": cmd_train, "evaluate": cmd_evaluate, "presets": cmd_presets,
             "datasets": cmd_datasets, "bench": cmd_bench, "plot": cmd_plot,
-            "compare": cmd_compare, "collect": cmd_collect, "relabel": cmd_relabel}
+            "compare": cmd_compare, "collect": cmd_collect, "relabel": cmd_relabel,
+            "export": cmd_export}
 
 
 def main(argv: list[str] | None = None) -> int:
