@@ -1,9 +1,10 @@
 """Paired A/B of one config field (or the case's `batch_devices`) on a `mqncqr bench` case.
 
-This VM's timings move by 10-30% between runs, so two bench runs cannot tell a 10% change.
-This compiles the case once per value of the field, then alternates their calls (value A,
-value B, value A, ...) on the same data and keys (`bench.paired_ms`), so that the machine's
-slow and fast moments fall on every value alike, and reports the median call of each.
+A shared machine's timings move between runs by more than most changes, so two bench runs
+cannot tell them apart (docs/performance.md#measuring-a-change). This compiles the case
+once per value of the field, then alternates their calls (value A, value B, value A, ...)
+on the same data and keys (`bench.paired_ms`), so that the machine's slow and fast moments
+fall on every value alike, and reports the median call of each.
 
     python scripts/bench_ab.py --case mqn-cqr-paper --field critic_batch_blocks --values 1 8 \\
         --calls 8 --json docs/results/ab_critic_batch_blocks_mqn_cqr_paper.json

@@ -1,4 +1,4 @@
-"""Session 10's probes of where the elementwise time goes on this CPU (docs/performance.md).
+"""Probes of where the elementwise time goes on this CPU (docs/performance.md#block-sums).
 
 Four measurements, each best of `rounds` timed calls after a warm-up (`bench.compiled_ms`):
 

@@ -1,11 +1,11 @@
 """Does evaluating the critic's prediction pass in blocks of the batch pay?
 
-The by-fraction penalty became fast by working on cache-sized blocks. This probe applies the
+The by-fraction penalty is fast because it works on cache-sized blocks. This probe applies the
 same idea to the critic's prediction pass alone (`mqn-cqr-paper` sizes: twin released MQN
 critics, batch 256, N = 32, hidden 256): the batch is split into `blocks` blocks evaluated
 one after the other by `lax.map`, optionally with `jax.checkpoint` so that the backward pass
 recomputes each block instead of storing it, or by `blocks.block_sum`, which computes each
-block's gradient with its value (what the update does since session 10). It times the
+block's gradient with its value (what the update does). It times the
 forward and the forward + backward (parameter gradients of an L1 stand-in for the quantile
 loss), best of `rounds`.
 

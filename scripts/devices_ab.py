@@ -2,7 +2,8 @@
 its -2dev / -4dev / -8dev variants (`--batch-devices`), each in a fresh process, in turn,
 `rounds` times.
 
-A process's unused CPU devices slow a program that runs on one (docs/performance.md), so
+A process's unused CPU devices slow a program that runs on one
+(docs/performance.md#the-default---batch-devices-auto), so
 the paired A/B of `scripts/bench_ab.py --field batch_devices`, which compiles every device
 count in one process, handicaps the smaller counts; here every count gets a process with
 exactly its devices (`scripts/bench_k_sweep.py` at the case's K).

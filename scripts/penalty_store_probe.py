@@ -1,4 +1,4 @@
-"""Would keeping the penalty loop's matmul outputs for its backward pass pay? (third try)
+"""Would keeping the penalty loop's matmul outputs of the whole batch for its backward pass pay?
 
 The by-fraction penalty (`networks.weighted_column_sum`) recomputes each visited fraction's
 forward in its backward loop: 4 matmul passes per fraction instead of 3. This probe writes a

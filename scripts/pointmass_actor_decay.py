@@ -4,11 +4,11 @@ Trains `mqncqr train` (PointMass, cvar:0.1) for five seeds in one vmapped progra
 schedule and writes every seed's evaluations (worst-0.1 return every 1000 updates, and the
 final 100-episode evaluation) to OUT.json:
 
-* `constant`: `--actor-lr-decay-steps 0` (the default before session 22);
+* `constant`: `--actor-lr-decay-steps 0` (no decay);
 * `whole`: a cosine decay over the whole run (`--actor-lr-decay-start 0
   --actor-lr-decay-steps 12000`);
 * `late`: held for 8000 updates, then a cosine decay to 0 over the last 4000 (the task's
-  default since session 22).
+  default).
 
     python scripts/pointmass_actor_decay.py --schedules whole late \
         --out docs/results/pointmass_actor_decay

@@ -4,7 +4,7 @@
 batch 128, N = 16: `tasks.POINTMASS_CONFIG`). This compiles its block of K = 250 updates
 with `critic_batch_blocks` 1 and 8 and times them in alternation (`bench.paired_ms`), on
 random data of PointMass's shapes. `--whole-pass-rule off` patches `BLOCK_MIN_ELEMENTS` to
-1, so the 8 requested blocks are cut as before that rule (4 blocks of 512 rows).
+1, so the 8 requested blocks are cut as without that rule (4 blocks of 512 rows).
 
     python scripts/pointmass_blocks_ab.py --json docs/results/ab_critic_blocks_pointmass.json
 """

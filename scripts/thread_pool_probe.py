@@ -2,7 +2,7 @@
 
 Each setting runs in a fresh process that compiles and runs one matmul, then counts its
 threads by name (/proc/self/task/*/comm): `tf_XLAEigen` is the intra-op pool the devices'
-ops share. The question behind it (docs/performance.md, "What the threads do"): can a
+ops share. The question behind it (docs/performance.md#what-the-threads-do): can a
 program with N CPU devices be given fewer pool threads than N?
 
     python scripts/thread_pool_probe.py --json docs/results/thread_pool_probe.json

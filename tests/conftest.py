@@ -40,12 +40,8 @@ for _name, _value in _CACHE_SETTINGS.items():
 # So the tests compile them with XLA's optimisations off (`jax_disable_most_optimizations`:
 # LLVM's passes) and with its older elementwise code generator (`xla_cpu_use_fusion_emitters`
 # off, the MLIR fusion emitters being slow to compile): the same program, in machine code
-# that runs slower and may round differently. The two-paths task's block of 50 updates, with
-# the library's compile options: 6.7 s to compile as users' programs, 5.8 s without the
-# optimisations, 2.6 s without both, and 24.8 / 5.9 / 6.4 updates/s (`python
-# scripts/compile_settings_probe.py`, session 18; session 16, before those options: 5.4 /
-# 3.8 / 2.5 s). The suite took 919 s, 789 s without the optimisations, 564 s without both
-# (fresh clones, one run each, session 16). So the learning runs, whose programs run for
+# that compiles in under half the time, runs slower and may round differently
+# (docs/performance.md#compiler-options). So the learning runs, whose programs run for
 # minutes, compile as users' programs do (`optimised_compiles`). The processes a test starts
 # inherit the first setting.
 _FAST_COMPILES = "jax_disable_most_optimizations"
@@ -113,9 +109,8 @@ def _one_core_per_worker(monkeypatch):
     """`--batch-devices auto` sees one usable core: the suite's two workers take one core
     each, and splitting a worker's batch across both would make the workers compete. The
     tests of auto itself patch it back. (Module-scoped fixtures are built before this
-    function-scoped patch, so the two-paths learning runs do split across the 4 devices;
-    against one device in a 1-device process, with both workers busy, the two modules took
-    the same time: 217 and 220 s against 223 and 218, session 15, scratch timing.)"""
+    function-scoped patch, so the two-paths learning runs do split across the 4 devices,
+    which with both workers busy takes them no longer than one device would.)"""
     from mqncqr import train
 
     monkeypatch.setattr(train, "usable_cores", lambda: 1)

@@ -44,9 +44,8 @@ class Case:
     overrides: tuple = ()  # (field, value) pairs on top of the algorithm's defaults
     seeds: int = 1  # > 1: vmapped over seeds in one program
     # updates per timed call: enough that the call's fixed costs (dispatch, and the runtime
-    # faulting in its temporary buffers, ~70 000 pages for mqn-cqr-paper) are amortised as
-    # in training at K = 250 (scripts/bench_k_sweep.py: the paper case gains 18-24% from K = 2
-    # to 16 and is flat from 8)
+    # faulting in its temporary buffers) are amortised as in training at K = 250
+    # (docs/performance.md#fixed-costs-of-a-call)
     scan_steps: int = 16
     # > 1: each minibatch split across this many devices (`--batch-devices`)
     batch_devices: int = 1
@@ -68,14 +67,14 @@ CASES = {
     # the same math evaluating the penalty's whole set of fractions at once (the reference)
     "mqn-cqr-cql-whole-set": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql",
                                                         penalty_by_fraction=False).items()),
-                                  scan_steps=4),  # 3.7 s per update
+                                  scan_steps=4),  # seconds per update
     "mqn-cqr-cql-bf16": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql",
                                                    matmul_dtype="bfloat16").items()),
                              scan_steps=8),
     # the documented faster configuration (SPEC 7's mqn-cqr-cql-fast): the project's default
     # MQN (median, width, softplus), whose penalty reads its single tau_c through a small grid
     # of 8 cells instead of the full sorted set of 32 fractions (its 8 critic blocks of the
-    # batch are the default since session 10, kept explicit so the case stays the same)
+    # batch, the default, named so that the case does not follow a change of the default)
     "mqn-cqr-cql-fast": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8)),
                              scan_steps=8),
     "mqn-cqr-paper": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items())),
@@ -111,25 +110,23 @@ CASES = {
     "mqn-cqr-pointmass": Case("mqn-cqr", task="pointmass", scan_steps=250),
     "mqn-cqr-two-paths": Case("mqn-cqr", task="two-paths", scan_steps=250),
 }
-# the same split across 2, 4 and 8 CPU devices (`--batch-devices`; `auto` takes 8 for the
-# hopper-sized ones on a CPU with 2 or more cores and 2 MiB of L2 per core, 2 on a smaller L2:
-# `train.split_steps`), whose programs run side by side on the cores (one device uses them
-# all)
+# the same split across 2, 4 and 8 CPU devices (`--batch-devices`; what `auto` takes for
+# each depends on the CPU: `train.split_steps`), whose programs run side by side on the cores
 for _name in ("mqn-cqr-cql", "mqn-cqr-cql-fast", "mqn-cqr-paper", "mqn-cqr-paper-5seeds",
               "mqn-cqr-paper-cvar", "mqn-cqr-two-paths", "mqn-cqr-pointmass"):
     for _devices in (2, 4, 8):
         CASES[f"{_name}-{_devices}dev"] = dataclasses.replace(CASES[_name],
                                                               batch_devices=_devices)
-# and the bf16 variants split: on a CPU with AMX (8 devices by `auto`) or AVX-512 bf16 (Zen 4,
-# 2 devices) bf16 matmuls run at 2-5x the fp32 rate; does that survive the split, where the
-# elementwise work is most of the update?
+# and the bf16 variants split: does a faster bf16 matmul still pay where the elementwise work
+# is most of the update? (docs/performance.md#matmul-layouts-the-fraction-embedding-bf16)
 for _name in ("mqn-cqr-cql-bf16", "mqn-cqr-cql-fast-bf16", "mqn-cqr-paper-bf16"):
     for _devices in (2, 8):
         CASES[f"{_name}-{_devices}dev"] = dataclasses.replace(CASES[_name],
                                                               batch_devices=_devices)
 # what `mqncqr bench` runs without --cases: everything that fits a 24 GiB, 2-core machine,
 # except the -8dev cases: naming one makes JAX create 8 CPU devices for the whole bench,
-# which slow its 1-device cases (SAC -37%, docs/performance.md), so they are run on their own
+# which slow its 1-device cases (docs/performance.md#the-default---batch-devices-auto), so
+# they are run on their own
 TOO_LARGE_FOR_CPU = ("mqn-cqr-cql-5seeds", "mqn-cqr-cql-whole-set-5seeds")
 RUN_ALONE = tuple(n for n in CASES if n.endswith("-8dev"))
 DEFAULT_CASES = tuple(n for n in CASES if n not in TOO_LARGE_FOR_CPU + RUN_ALONE)
@@ -139,7 +136,7 @@ def matmul_ceiling(size: int = 2048, repeats: int = 5, rounds: int = 3,
                    dtype: str = "float32") -> float:
     """GFLOP/s of a large matmul on this machine (the roofline for dense work): the best
     of `rounds` rounds of `repeats` products, since a VM's slow moments would otherwise lower
-    the roofline and raise every fraction of it (one session's consecutive rounds: 175-249).
+    the roofline and raise every fraction of it.
     `dtype` "bfloat16": bf16 inputs with an fp32 result, as `--matmul-dtype bfloat16` runs
     the critic's matmuls."""
     a = jax.random.normal(jax.random.PRNGKey(0), (size, size), jnp.float32).astype(dtype)

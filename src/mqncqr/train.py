@@ -85,10 +85,10 @@ class RunArgs:
     batch_devices: int | Literal["auto"] = "auto"
     """Split each minibatch across this many devices in one program (data parallel, SPMD):
     the same update to float rounding. On a CPU, JAX is given that many CPU devices sharing
-    its cores, whose programs then run side by side: on 2 cores, 2 make the hopper-sized
-    MQN-CQR updates about a third faster, and SAC-sized ones about a quarter slower
-    (docs/performance.md). auto: on a CPU with 2 or more cores, 4 or 8 CPU devices for the
-    algorithms measured to gain (MQN-CQR, IQN-CQR), by their update's size
+    its cores, whose programs then run side by side: that pays for large MQN-CQR updates and
+    costs for small ones (docs/performance.md#splitting-the-batch-over-cpu-devices). auto: on
+    a CPU with 2 or more cores, 2, 4 or 8 CPU devices for the algorithms measured to gain
+    (MQN-CQR, IQN-CQR), by their update's size and the CPU's L2 cache
     (`auto_split_devices`), else 1."""
 
     def validate(self) -> None:
@@ -124,12 +124,9 @@ def usable_cores() -> int:
 
 _GFLOP_CACHE: dict = {}
 
-# The 4- and 8-device steps of the algorithms' `split_batch` were measured on an Intel Xeon
-# with 2 MiB of L2 cache per core. On an AMD EPYC with 512 KiB per core (session 20,
-# `scripts/devices_ab.py`, each device count in its own process), 2 devices beat 4 and 8
-# on the `paper` update (5.18 against 4.82 and 4.52 updates/s) and on the two-paths task's,
-# so a CPU with less L2 per core than LARGE_L2_BYTES splits across at most
-# SMALL_L2_MOST_DEVICES (docs/performance.md, "The default: `--batch-devices auto`")
+# The algorithms' 4- and 8-device steps pay where each core has a large L2 cache; with less
+# than LARGE_L2_BYTES per core, 2 devices beat them, so such a CPU splits across at most
+# SMALL_L2_MOST_DEVICES (docs/performance.md#the-default---batch-devices-auto)
 LARGE_L2_BYTES = 2 * 2**20
 SMALL_L2_MOST_DEVICES = 2
 
@@ -174,8 +171,8 @@ def auto_split_devices(algo: Algorithm, config, obs_dim: int, act_dim: int) -> i
     the devices of the last of its `split_batch` steps that one update's matmul FLOP reach
     (`cost.update_matmul_flops`, its jaxpr traced on shapes alone) and whose device count
     the batch divides, with 2 or more usable cores; else 1. It does not start JAX's backend,
-    so the CLI asks JAX for exactly that many CPU devices (extra devices slow a program that
-    runs on one: 4 slowed mqn-cqr-paper's by 8%, 8 SAC's by 37%, docs/performance.md)."""
+    so the CLI asks JAX for exactly that many CPU devices: extra devices slow a program that
+    runs on one (docs/performance.md#the-default---batch-devices-auto)."""
     steps = split_steps(algo)
     if not steps or usable_cores() < 2:
         return 1

@@ -35,27 +35,18 @@ class Algorithm:
         return self.config_cls(**dict(self.defaults))
 
 
-# MQN-CQR's blocked passes run per device when the batch is split. Measured on 2 cores
-# (docs/results/batch_devices_sweep*.json, ab_batch_devices_*.json), 1 -> 2 CPU devices:
-# +3% at 0.42 GFLOP per update (pointmass), +43% at 1.55 (two-paths), +20-49% at hopper
-# sizes; 2 -> 4: -10% at 0.42, +22-38% from 1.55 on; 4 -> 8: -13% and -7% at 1.55 and 2.2,
-# +4% at 6.6, +5-15% from 22.8 on. CQL -1% at 13.5, O-RAAC -3% at 4.6, SAC -25% and BC -34%
-# on 2 devices: not split. The sizes are matmul GFLOP by `cost.update_matmul_flops` (90-99%
-# of XLA's count on these updates). Those runs were on an Intel Xeon with 2 MiB of L2 per
-# core; `train.split_steps` caps the steps at 2 devices on smaller L2s (session 20's EPYC)
+# MQN-CQR's blocked passes run per device when the batch is split, so splitting pays from
+# these matmul GFLOP per update (`cost.update_matmul_flops`); the other algorithms' updates
+# never gain (docs/performance.md#the-default---batch-devices-auto). `train.split_steps`
+# caps the steps at 2 devices on a CPU with less than 2 MiB of L2 cache per core
 SPLIT_MQN_CQR = ((1.0, 2), (1.0, 4), (20.0, 8))
 
-# XLA's CPU backend hands dots and reductions, with the elementwise ops around them, to
-# YNNPACK (its default fusion types: LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT and _REDUCE). Dots
-# alone, without the reductions (the program of XLA_FLAGS=
-# --xla_cpu_experimental_ynn_fusion_type=-reduce, same compiled text), measured in fresh
-# processes (docs/results/ab_xla_no_ynn_reduce_*.json, ab_commit_ynn_dots_only_*.json):
-# MQN-CQR on one device +16-20% on Risky PointMass (0.42 matmul GFLOP per update), +12% on
-# two-paths (1.55); but at hopper sizes -23% with the `paper` penalty (22.8), -24% and -29%
-# with the `cql` penalty's by-fraction loop, and -11% on 8 devices. SAC (the `cql` algorithm
-# without its penalty, 0.58 GFLOP at hopper sizes) on a Zen 4: +7% and +9% over 3 rounds
-# each (docs/results/ab_xla_no_ynn_reduce_sac_zen4*.json); CQL with its penalty was not
-# measured. So: small one-device updates only, and neither `cql` penalty
+# XLA's CPU backend hands dots and reductions (its default fusion types
+# LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT and _REDUCE), with the elementwise ops around them, to
+# YNNPACK. Dots alone (the program of XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=-reduce)
+# are faster for small one-device updates, slower at hopper sizes, with the `cql` penalty's
+# loop and on split batches (docs/performance.md#compiler-options); CQL with its penalty
+# keeps XLA's defaults, unmeasured
 YNN_DOTS_ONLY = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
 YNN_DOTS_ONLY_BELOW_GFLOP = 2.0
 
