@@ -22,7 +22,7 @@ nvidia-smi > "$out/nvidia-smi.txt" 2>&1 || true
 export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
 python -c "import jax, mqncqr; print(jax.devices())" | tee "$out/devices.txt"
 # 100 updates per timed call, as training's K = 250 would see them (at GPU speeds a call's
-# fixed costs weigh more than on the CPU, docs/performance.md "Fixed costs of a call")
+# fixed costs weigh more than on the CPU, docs/performance.md#fixed-costs-of-a-call)
 python -m mqncqr bench --scan-steps 100 --repeats 5 --json "$out/bench_gpu.json" --cases \
   mqn-cqr-cql mqn-cqr-cql-whole-set mqn-cqr-cql-fast mqn-cqr-cql-fast-whole-set \
   mqn-cqr-cql-5seeds mqn-cqr-cql-whole-set-5seeds mqn-cqr-paper sac mqn-cqr-cql-bf16 \

@@ -23,9 +23,8 @@ from jax.sharding import PartitionSpec
 _BATCH_MESH = contextvars.ContextVar("mqncqr_batch_mesh", default=None)
 
 # True: sums across devices as one flat buffer per dtype (`packed_psum`, `rows_apply`,
-# `replicated_rows`). Off by default: on this CPU it was 5% slower, not faster (the
-# concatenation and the one large exchange cost more than the 36 small ones it saves,
-# docs/performance.md, "One exchange per sum")
+# `replicated_rows`). Off by default: copying every gradient in and out of the buffer costs
+# more than the exchanges it saves (docs/performance.md#one-exchange-per-sum)
 PACK_DEVICE_SUMS = False
 
 

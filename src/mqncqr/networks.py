@@ -25,7 +25,8 @@ MATMUL_DTYPES = ("float32", "bfloat16")
 # Which Dense layers of the critics read their input as rows [R, K] (R the product of the
 # lead axes): "all", "mix" (the third layer's, where the FLOP are) or "none". As rows, a
 # layer's weight gradient contracts one axis instead of several, which spares XLA's CPU
-# backend a transposing copy of the output gradient per matmul (docs/performance.md).
+# backend a transposing copy of the output gradient per matmul
+# (docs/performance.md#matmul-layouts-the-fraction-embedding-bf16).
 FLAT_ROWS = "mix"
 # A layer read as rows computes its weight gradient from a transposed copy of its input
 # (`rows_matmul`), True, or lets autodiff contract the rows of both operands, False
@@ -34,8 +35,8 @@ ROWS_WEIGHT_GRADIENT_COPY = True
 FLAT_Q_ROWS = True
 # How `Critic.read_index_reduced` back-propagates each fraction's column (the third layer's
 # LayerNorm, ReLU, 256 -> 1 output and non-negativity): "row-stats" keeps five numbers per
-# row from the forward loop, and the backward is elementwise work and column sums
-# (`ColumnByRows`; -1% to +7% paired over five cases, docs/performance.md);
+# row from the forward loop, and the backward is elementwise work and column sums, with no
+# recomputed forward (`ColumnByRows`, docs/performance.md#the-penalty-read-one-fraction-at-a-time);
 # "autodiff" recomputes the column's forward and lets JAX differentiate it
 COLUMN_BACKWARD = "row-stats"
 # the critics' LayerNorm epsilon by default (flax's; the released PyTorch code's is 1e-5: the
@@ -73,7 +74,8 @@ def rows_matmul(x, w):
     """x [R, K] @ w [K, F] -> [R, F], whose weight gradient x^T g reads a transposed copy of
     x: XLA's CPU backend runs a dot that contracts the rows of both operands on a slower
     kernel than YNNPACK's, so the copy (an `optimization_barrier` keeps it) pays for itself
-    (`ROWS_WEIGHT_GRADIENT_COPY`, docs/performance.md)."""
+    (`ROWS_WEIGHT_GRADIENT_COPY`,
+    docs/performance.md#matmul-layouts-the-fraction-embedding-bf16)."""
     return x @ w
 
 
@@ -119,13 +121,12 @@ _COS_TAYLOR = tuple((-1) ** k / math.factorial(2 * k) for k in range(6, -1, -1))
 def cosine_embedding(tau, embed_dim: int):
     """cos(pi i tau) for i = 1..embed_dim: tau [...] -> [..., embed_dim] (IQN's embedding).
 
-    XLA's CPU cosine reduces each argument (up to pi * embed_dim) by itself at about 3 ns
-    per element: 3-12% of an MQN-CQR update. Reduced by multiples of pi instead, the
-    argument needs no approximation: with n the integer nearest x = i tau, cos(pi x) =
-    (-1)^n cos(pi (x - n)), x - n is exact in floats, and |pi (x - n)| <= pi/2 takes a
-    short polynomial. 4-7x faster (`scripts/cosine_embedding_probe.py`), and about 3x
-    closer to the exact cosine than `jnp.cos` of the rounded product pi i tau
-    (`tests/test_networks.py`).
+    XLA's CPU cosine reduces each argument (up to pi * embed_dim) by itself, a visible share
+    of an MQN-CQR update. Reduced by multiples of pi instead, the argument needs no
+    approximation: with n the integer nearest x = i tau, cos(pi x) = (-1)^n cos(pi (x - n)),
+    x - n is exact in floats, and |pi (x - n)| <= pi/2 takes a short polynomial: faster
+    (docs/performance.md#matmul-layouts-the-fraction-embedding-bf16), and about 3x closer to
+    the exact cosine than `jnp.cos` of the rounded product pi i tau (`tests/test_networks.py`).
     """
     i = jnp.arange(1, embed_dim + 1, dtype=tau.dtype)  # [E]
     x = i * tau[..., None]  # [..., E]
@@ -281,8 +282,7 @@ class MQNCritic(nn.Module):
 BLOCK_MIN_ROWS = 512  # rows per critic below which a block of the batch is not split further
 # activations (rows x hidden width) per critic below which a critic's pass over the batch is
 # not split (`width` of block_count): it fits in cache whole, and blocks only add overhead
-# (PointMass, hidden 64: 126 updates/s whole against 93 in 4 blocks,
-# scripts/pointmass_blocks_ab.py)
+# (docs/performance.md#block-sums)
 BLOCK_MIN_ELEMENTS = 512 * 256
 
 
@@ -384,7 +384,7 @@ class Critic:
             return self._quantiles(params, obs, act, tau, fractions.full)
         # Blocks of the batch, one after the other: each block's activations stay in cache,
         # and under differentiation its forward is recomputed in the backward pass instead
-        # of stored (jax.checkpoint). The same numbers (docs/performance.md).
+        # of stored (jax.checkpoint). The same numbers (docs/performance.md#block-sums).
         per_item = tau.ndim - 1 == len(lead) and tau.shape[0] == lead[0]
         block = jax.checkpoint(lambda xs: self._quantiles(
             params, xs[0], xs[1], xs[2] if per_item else tau, fractions.full))
@@ -463,7 +463,7 @@ class Critic:
         every lane's columns, `_loop_range`), instead of all N, when `window` is set: for
         weights that need few columns (`risk.RiskMeasure.low_tail`). Dense weights would pay
         for the switch and gain nothing (its differentiation keeps every branch's residuals,
-        zero where a branch is not taken: -2% on `mqn-cqr-paper`, docs/performance.md).
+        zero where a branch is not taken, docs/performance.md#windowed-reads).
         Differentiable in the parameters and the inputs; through the window, the fractions
         and weights carry no gradient (a risk's are drawn for the update, not learned).
         """
@@ -539,7 +539,7 @@ class Critic:
         actions' rows are evaluated at the window's fractions only, beside the N rows of
         `act` in one [..., N + M size, H] pass, the fraction features phi(tau) computed once
         for all 1 + M actions (the `paper` penalty's policy action in the prediction's pass:
-        its index needs 1 to N of the N fractions, docs/performance.md).
+        its index needs 1 to N of the N fractions, docs/performance.md#windowed-reads).
         """
         n = tau.shape[-1]
         m = others.shape[-2]
@@ -585,7 +585,8 @@ class Critic:
         stores its visited fractions' third-layer outputs in a buffer that every block reuses,
         and back-propagates them while they are still in cache: 3 matmul passes per visited
         fraction instead of the 4 of :func:`weighted_column_sum`, and none of the blocks'
-        residuals are kept for a later backward pass (docs/performance.md). Each
+        residuals are kept for a later backward pass
+        (docs/performance.md#the-penalty-read-one-fraction-at-a-time). Each
         fraction's column is back-propagated from five numbers per row that the forward loop
         keeps beside the outputs (:class:`ColumnByRows`, `COLUMN_BACKWARD`).
         """

@@ -162,20 +162,21 @@ class MQNCQRConfig:
     through its grid under `width`) one fraction at a time, visiting only the fractions it
     depends on (j <= index under the bottom anchor), in blocks of the batch, the gap's
     gradient computed with it block by block (`Critic.read_index_reduced`): the same gaps
-    and gradients as evaluating the whole set at once (off), faster and far smaller here."""
+    and gradients as evaluating the whole set at once (off), faster, in far less memory
+    (docs/performance.md#the-penalty-read-one-fraction-at-a-time)."""
     penalty_in_prediction: bool = True
     """MQN `count` with the `paper` penalty: evaluate the penalty's policy action in the
     prediction's own pass, beside the dataset action at the same fractions (under `count`
     the penalty reads the prediction's set), its fraction features shared and its gradient
     computed block by block with the prediction's; off: the penalty on its own
-    (`penalty_by_fraction`). The same gaps and gradients; on (the default) +11-12% on
-    mqn-cqr-paper and +29-39% on 5 vmapped seeds of it here (docs/performance.md)."""
+    (`penalty_by_fraction`). The same gaps and gradients, one pass fewer
+    (docs/performance.md#windowed-reads)."""
     penalty_window: bool = True
     """With `penalty_in_prediction`: evaluate the policy action only at the smallest window of
     the set's fractions (a multiple of N/8) that its index needs, j <= index under the bottom
     anchor (`networks.Critic.quantiles_and_read`, a `lax.switch` over the window sizes around
     each block's value and gradient), instead of all N: the same gaps and gradients, 50
-    instead of 64 rows per state on average at N = 32 (docs/performance.md)."""
+    instead of 64 rows per state on average at N = 32 (docs/performance.md#windowed-reads)."""
     penalty_batch_blocks: int = 8
     """Most blocks of the batch for `penalty_by_fraction` (see `networks.block_count`): small
     blocks keep one fraction's activations in cache."""
@@ -187,8 +188,8 @@ class MQNCQRConfig:
     state, so that a block holds as many rows as without the penalty). The prediction's loss
     and the actor's risk are sums over states: each block's value and gradient are computed
     together while its activations are in cache (`blocks.block_sum`); the TD target is read
-    in blocks. The same numbers as the whole batch (tests/test_mqn_cqr_update.py), 0-7%
-    faster in paired A/Bs on this 2-core CPU and 2-4x smaller (docs/performance.md)."""
+    in blocks. The same numbers as the whole batch (tests/test_mqn_cqr_update.py), with a
+    smaller peak of memory (docs/performance.md#block-sums)."""
     penalty_chunks: int = 1
     """Evaluate the penalty's sampled actions in this many chunks, recomputed in the backward
     pass (must divide 3 x num_penalty_actions for `cql`): same math, far less memory."""
@@ -421,7 +422,7 @@ def gap_weight_in_loss(config: MQNCQRConfig, log_alpha_prime):
 
 # `prediction_terms` reads the penalty window from one row of weights where every row's are
 # the same (`Critic.offset_weights_shared`); False reads it from the whole batch (the A/B of
-# docs/performance.md)
+# docs/performance.md#windowed-reads)
 WINDOW_FROM_ONE_ROW = True
 
 
@@ -450,7 +451,7 @@ def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pre
     ood_action, index, ood_weight = (None, 0, 0.0) if penalty is None else penalty
     m = 0 if ood_action is None else ood_action.shape[1]
     # 1 + M actions per state: (1 + M) times the blocks, so that each holds as many rows as
-    # the prediction alone (+7% on mqn-cqr-paper against as many blocks, docs/performance.md);
+    # the prediction alone and stays in cache (docs/performance.md#windowed-reads);
     # 1 stays the whole batch
     most = config.critic_batch_blocks * (1 + m) if config.critic_batch_blocks > 1 else 1
     blocks = block_count(batch, n * (1 + m), most, width=config.hidden)
