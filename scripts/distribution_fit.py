@@ -1,12 +1,12 @@
 """Fit the Two-paths return distribution by quantile regression with each critic variant.
 
-Two-paths (SPEC 4.4, one step, length 0) has known return distributions: the safe path
+Two-paths (Fig. 1 of the paper, one step, length 0) has known return distributions: the safe path
 (action < 0) pays -5 for sure, the risky path (action >= 0) pays -20 with probability 0.1 and
 -3 otherwise, so its CVaR_0.1 is -20. Every transition is terminal, so the regression target
 of Z(s, a, tau) is the transition's own reward. This script trains, per critic configuration
 and seed, one critic on the whole offline dataset (both paths jointly) with the quantile Huber
-loss, then compares the learned quantiles with the closed-form ones (SPEC 2.2, "Measured on
-the paper's own Fig. 1 example").
+loss, then compares the learned quantiles with the closed-form ones (the design probe of
+docs/algorithm.md#the-critics).
 
 Configurations: the IQN critic and the MQN for every anchor x gap_weight x nonneg (8), with
 gap_scale C = 32 for `width`. `released` is bottom + count + relu (the authors' code), `default`
@@ -52,7 +52,8 @@ RISKY_ACTION, SAFE_ACTION = 0.5, -0.5
 RISKY_ACTIONS = (0.1, 0.3, 0.5, 0.7, 0.9)
 SAFE_ACTIONS = (-0.9, -0.7, -0.5, -0.3, -0.1)
 LABELS = {"mqn-bottom-count-relu": "released", "mqn-median-width-softplus": "default"}
-# SPEC 2.2 probe: lowest learned quantiles (path 2 only, seeds 0-2, hidden 64, 4000 steps)
+# the design probe (docs/algorithm.md#the-critics): lowest learned quantiles (path 2 only,
+# seeds 0-2, hidden 64, 4000 steps)
 SPEC_PROBE = {
     "iqn": "about -19.6",
     "mqn-bottom-count-relu": "flat at -3.1",
@@ -194,7 +195,7 @@ AVG_COLUMNS = (
 
 
 def verdict(results: dict) -> str:
-    """A paragraph comparing the measurement with SPEC 2.2's probe, computed from the numbers."""
+    """A paragraph comparing the measurement with the design probe, computed from the numbers."""
     done = {n: r for n, r in results.items() if r["seeds"]}
     if not done:
         return "No fit has finished yet."
@@ -213,10 +214,11 @@ def verdict(results: dict) -> str:
                 ("cvar_risky", "z_low_risky", "mae_risky", "mae_safe", "crossing")}
             for n in done}
     parts = []
-    probe = [f"`{n}` (SPEC: {SPEC_PROBE[n]}; here the fixed fractions below 0.1 average "
+    probe = [f"`{n}` (probe: {SPEC_PROBE[n]}; here the fixed fractions below 0.1 average "
              f"{mean[n]['z_low_risky']:.2f}, MAE risky {mean[n]['mae_risky']:.2f})"
              for n in SPEC_PROBE if n in mean]
-    parts.append("SPEC 2.2's probe against this measurement: " + "; ".join(probe) + ".")
+    parts.append("The design probe (docs/algorithm.md#the-critics) against this measurement: "
+                 + "; ".join(probe) + ".")
     parts.append(
         "The probe regressed path 2 alone; here one critic is fitted on both paths at once "
         "(the dataset's uniform actions), so the numbers are comparable but not identical.")
@@ -326,7 +328,7 @@ def write_outputs(out: Path, meta: dict, results: dict) -> None:
         "",
         table(results, AVG_COLUMNS),
         "",
-        "## Comparison with SPEC 2.2's probe",
+        "## Comparison with the design probe",
         "",
         verdict(results),
         "",

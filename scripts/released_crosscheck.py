@@ -59,7 +59,7 @@ import numpy as np
 # hidden 256 (the release's baseline net is 256 wide whatever the hidden size), embedding 64,
 # M 10 actions per source for the penalty
 SIZES = dict(obs=11, act=3, batch=64, n=32, hidden=256, embed=64, m=10)
-# the hopper-medium row of SPEC 2.6 with CVaR_0.1 (WCQL's constructor arguments)
+# the hopper-medium row of the per-task presets with CVaR_0.1 (WCQL's constructor arguments)
 SETTINGS = dict(min_z_weight=10.0, lagrange_thresh=10.0, actor_lr=3e-5, risk_type="cvar",
                 risk_param=0.1, use_automatic_entropy_tuning=True)
 CRITICS = ("zf1", "zf2", "target_zf1", "target_zf2")

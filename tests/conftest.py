@@ -185,7 +185,7 @@ def run_cli(argv, capsys):
 
 
 def assert_one_line_error(code, err, *needles):
-    """SPEC 7: exit status 2 and one line on stderr, no traceback, naming what is wrong."""
+    """The CLI's error rule: exit 2, one line on stderr, no traceback, naming what is wrong."""
     assert code == 2 and "Traceback" not in err, err
     assert len(err.strip().splitlines()) == 1, err
     for needle in needles:

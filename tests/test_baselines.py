@@ -1,5 +1,6 @@
-"""The baselines of SPEC 3 (CQL, O-RAAC, BC): their formulas against NumPy references and
-their bookkeeping (shared fractions, the actor's update period, config validation)."""
+"""The baselines (CQL, O-RAAC, BC; docs/algorithm.md#baselines): their formulas against NumPy
+references and their bookkeeping (shared fractions, the actor's update period, config
+validation)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""`mqncqr collect` (SPEC 4.3) at tiny scale: SAC, levels, the loader, exact resume."""
+"""`mqncqr collect` (docs/algorithm.md#making-d4rl-style-datasets) at tiny scale: SAC, levels,
+the loader, exact resume."""
 
 from __future__ import annotations
 

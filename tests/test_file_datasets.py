@@ -1,4 +1,5 @@
-"""Training on dataset files (SPEC 4, 7): relabel, train --dataset PATH, evaluate, datasets."""
+"""Training on dataset files (docs/algorithm.md#datasets-and-tasks): relabel, train --dataset
+PATH, evaluate, datasets."""
 
 from __future__ import annotations
 

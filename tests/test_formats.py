@@ -1,4 +1,5 @@
-"""Dataset files (SPEC 4.1): D4RL HDF5 semantics, Minari, the project's file, validation."""
+"""Dataset files (docs/algorithm.md#dataset-files): D4RL HDF5 semantics, Minari, the project's
+file, validation."""
 
 from __future__ import annotations
 

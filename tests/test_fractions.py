@@ -1,4 +1,5 @@
-"""Fraction schemes of SPEC 2.1 against NumPy references built from the same uniform draws."""
+"""Fraction schemes (docs/algorithm.md#quantile-fractions) against NumPy references built from
+the same uniform draws."""
 
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ SHAPES = st.sampled_from([(1, 1), (3, 8), (2, 32)])  # few shapes: each one comp
 
 
 def _iqn_reference(u):
-    """SPEC 2.1 written with loops: w = (u+0.1)/sum, tau = cumsum(w), midpoints."""
+    """The `iqn` scheme written with loops: w = (u+0.1)/sum, tau = cumsum(w), midpoints."""
     u = np.asarray(u, np.float64)
     batch, n = u.shape
     widths = np.zeros_like(u)

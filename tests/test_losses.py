@@ -1,4 +1,5 @@
-"""Quantile Huber loss (SPEC 2.3) and conservative penalties (SPEC 2.4) against NumPy loops."""
+"""Quantile Huber loss (eq. 18-20) and conservative penalties (eq. 15, CQL(H)) against NumPy
+loops."""
 
 from __future__ import annotations
 
@@ -184,7 +185,8 @@ def test_conservative_term(seed, weight, threshold, log_ap):
 def test_lagrange_gradient_from_the_gap_value_equals_backprop_through_the_critic(
         seed, weight, threshold, log_ap):
     """The released code differentiates -alpha' (w gap(theta) - thr) with the critic in the
-    graph; the alpha' gradient only needs the gap's value (SPEC 2.4, issue 6)."""
+    graph; the alpha' gradient only needs the gap's value (docs/algorithm.md#the-lagrange-rule,
+    issue 6)."""
     rng = np.random.default_rng(seed)
     theta = jnp.asarray(rng.normal(size=(2, 5)), jnp.float32)  # stand-in critic parameters
     x = jnp.asarray(rng.normal(size=(5, 7)), jnp.float32)

@@ -1,4 +1,5 @@
-"""One MQN-CQR update (SPEC 2.2-2.5): init, soft targets, a jitted step on tiny configs."""
+"""One MQN-CQR update (eq. 12-21, docs/algorithm.md): init, soft targets, a jitted step on tiny
+configs."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Critics and actor of SPEC 2.2 / 2.5: non-crossing, the triangular sums, reading fractions."""
+"""Critics and actor (docs/algorithm.md#the-critics): non-crossing, the triangular sums, reading
+fractions."""
 
 from __future__ import annotations
 
@@ -155,7 +156,7 @@ def test_mqn_offsets_non_decreasing_for_any_non_negative_gaps(n, data):
 
 
 # ---------------------------------------------------------------------------------------------
-# the fraction embedding cos(pi i tau) (SPEC 2.2's phi)
+# the fraction embedding cos(pi i tau) (eq. 14's phi)
 # ---------------------------------------------------------------------------------------------
 
 _embedding = jax.jit(networks.cosine_embedding, static_argnums=1)
@@ -186,12 +187,12 @@ def test_cosine_embedding_is_exact_where_the_cosine_is_plus_or_minus_one():
 
 
 # ---------------------------------------------------------------------------------------------
-# 3. mqn_offsets against explicit loops of the SPEC 2.2 formulas
+# 3. mqn_offsets against explicit loops of the formulas of docs/algorithm.md#the-critics
 # ---------------------------------------------------------------------------------------------
 
 
 def _offsets_reference(gaps, tau, anchor, gap_weight, scale):
-    """SPEC 2.2 with loops, for one row of distinct sorted fractions (float64)."""
+    """The MQN offsets with loops, for one row of distinct sorted fractions (float64)."""
     n = len(tau)
     c = np.zeros(n)
     for j in range(n):
@@ -220,7 +221,7 @@ def test_mqn_offsets_match_loop_reference(n, data):
     lo, hi = float(np.float32(1e-4)), float(np.float32(1 - 1e-4))
     tau = np.sort(data.draw(hnp.arrays(np.float32, (2, n), elements=st.one_of(
         st.floats(lo, hi, width=32), st.just(np.float32(0.5))))), axis=-1)
-    assume(all(len(np.unique(row)) == n for row in tau))  # SPEC's sets assume distinct fractions
+    assume(all(len(np.unique(row)) == n for row in tau))  # the formulas assume distinct fractions
     gaps = data.draw(hnp.arrays(np.float32, (2, n), elements=st.floats(0.0, 100.0, width=32)))
     for (anchor, gap_weight), got in _all_offsets(gaps, tau).items():
         got = np.asarray(got)

@@ -1,5 +1,6 @@
-"""Risky PointMass (SPEC 4.4): dynamics against a direct computation, the Monte Carlo check
-that the parameters separate the two objectives, and the offline data generator."""
+"""Risky PointMass (docs/algorithm.md#built-in-tasks): dynamics against a direct computation, the
+Monte Carlo check that the parameters separate the two objectives, and the offline data
+generator."""
 
 import numpy as np
 import pytest
@@ -71,7 +72,7 @@ def test_monte_carlo_separates_mean_and_worst_case():
     for detour in ("detour-right", "detour-left"):
         returns, risky, lengths = route_returns(detour, seed=1)
         assert risky.mean() < 0.01 and lengths.max() < 100  # round the disk, to the goal
-        assert straight.mean() - returns.mean() > 2.0  # SPEC: at least 2 points of mean
+        assert straight.mean() - returns.mean() > 2.0  # the design asks 2 points of mean
         assert worst_fraction_mean(returns) - worst_fraction_mean(straight) > 8  # >= 5 asked
     # the margins are far outside Monte Carlo error (standard error of the mean ~0.03)
     assert straight.std() / np.sqrt(len(straight)) < 0.05

@@ -1,4 +1,5 @@
-"""Risk measures and their estimators (SPEC 2.5) against closed forms and dense references."""
+"""Risk measures and their estimators (docs/algorithm.md#the-actor-and-its-risk-measures)
+against closed forms and dense references."""
 
 from __future__ import annotations
 

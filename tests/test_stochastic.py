@@ -1,4 +1,5 @@
-"""Stochastic locomotion tasks (SPEC 4.2): presets, live wrapper vs offline relabelling."""
+"""Stochastic locomotion tasks (Section V-B, docs/algorithm.md#stochastic-mujoco): presets, live
+wrapper vs offline relabelling."""
 
 from __future__ import annotations
 
@@ -32,7 +33,8 @@ from mqncqr.envs.stochastic import (
 )
 from mqncqr.evaluate import evaluate
 
-# (task, variant): kind, threshold, prob, cost, forward reward removed (SPEC 4.2 table)
+# (task, variant): kind, threshold, prob, cost, forward reward removed (the table of
+# docs/algorithm.md#stochastic-mujoco)
 SPEC_TABLE = {
     ("halfcheetah", "official"): ("velocity", 4.0, 0.05, 70.0, True),
     ("halfcheetah", "paper"): ("velocity", 4.0, 0.1, 70.0, False),  # r - q 1{v >= 4} B

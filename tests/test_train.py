@@ -1,4 +1,4 @@
-"""The fused trainer and the SPEC 7 run directory, on short Two-paths runs."""
+"""The fused trainer and the run directory (docs/algorithm.md), on short Two-paths runs."""
 
 import csv
 import dataclasses
@@ -71,7 +71,8 @@ def test_same_seed_same_numbers(tmp_path):
 
 
 def test_cql_penalty_with_lagrange_stays_bounded(tmp_path):
-    """SPEC 2.4: the default Lagrange form keeps a short run finite and bounded."""
+    """The default Lagrange form (docs/algorithm.md#the-cqr-penalty) keeps a short run finite
+    and bounded."""
     _, summary = short_run(tmp_path, "cql", steps=500, penalty="cql", min_z_weight=10.0,
                            lagrange_threshold=10.0)
     rows = read_csv(tmp_path / "cql" / "progress.csv")
@@ -128,7 +129,8 @@ def test_presets_apply_in_order_and_reject_unknown():
     assert task.actor_lr == 3e-6 and task.risk == "cvar:0.1" and task.anchor == "bottom"
     with pytest.raises(ValueError, match="unknown preset"):
         apply_presets(config, ["nope"])
-    # the CQL baseline takes a task's row (SPEC 2.6) from its neutral preset; it has no risk
+    # the CQL baseline takes a task's row (the released code's per-task settings) from its
+    # neutral preset; it has no risk
     cql = apply_presets(get_algorithm("cql").default_config(), ["hopper-medium-neutral"])
     assert (cql.min_z_weight, cql.lagrange_threshold, cql.actor_lr) == (10.0, 10.0, 3e-5)
     with pytest.raises(ValueError, match=r"sets \['risk'\]"):

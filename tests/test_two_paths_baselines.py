@@ -1,4 +1,5 @@
-"""Two-paths (Fig. 1): every baseline of SPEC 3 trains end to end on the same data.
+"""Two-paths (Fig. 1): every baseline (docs/algorithm.md#baselines) trains end to end on the
+same data.
 
 A module of its own so that a parallel run (pytest-xdist, one module per worker) can put it
 beside the MQN-CQR runs of test_two_paths.py and test_two_paths_cvar.py, the suite's two
@@ -12,9 +13,9 @@ import numpy as np
 import pytest
 from test_two_paths import START, _train_two_paths
 
-# The baselines of SPEC 3 on the same data and evaluation. O-RAAC's networks are shrunk here
+# The baselines on the same data and evaluation. O-RAAC's networks are shrunk here
 # (VAE 64-64, perturbation 64-64 instead of 750-750 and 400-300) only to keep the suite fast;
-# its batch is SPEC 3's 128. IQN-CQR (the MQN-CQR update with another
+# its batch is O-RAAC's 128. IQN-CQR (the MQN-CQR update with another
 # critic) and BC only have to train end to end, so they get 600 updates instead of 3000.
 BASELINES = {
     "cql-neutral": ("cql", "neutral", None, {}),

@@ -1,4 +1,4 @@
-"""`mqncqr bench`: throughput of the training step after compilation (SPEC 7).
+"""`mqncqr bench`: throughput of the training step after compilation (docs/performance.md).
 
 Each case runs `scan_steps` updates per compiled call on random data living on the device
 (hopper-sized, or of a built-in task's sizes with that task's config), exactly as the
@@ -71,7 +71,7 @@ CASES = {
     "mqn-cqr-cql-bf16": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql",
                                                    matmul_dtype="bfloat16").items()),
                              scan_steps=8),
-    # the documented faster configuration (SPEC 7's mqn-cqr-cql-fast): the project's default
+    # the documented faster configuration (the bench's mqn-cqr-cql-fast): the project's default
     # MQN (median, width, softplus), whose penalty reads its single tau_c through a small grid
     # of 8 cells instead of the full sorted set of 32 fractions (its 8 critic blocks of the
     # batch, the default, named so that the case does not follow a change of the default)

@@ -32,7 +32,7 @@ commands:
   presets    list the named hyperparameter presets
   datasets   list the built-in datasets and the dataset files found locally
   collect    make a D4RL-style dataset for a Gymnasium v5 env with the built-in SAC
-  relabel    add the stochastic (risky) rewards of SPEC 4.2 to a dataset file
+  relabel    add the stochastic (risky) rewards of the paper's Section V-B to a dataset file
   bench      throughput of the training step (updates/s, GFLOP/s)
 Run `mqncqr COMMAND --help` for the options of a command."""
 
@@ -429,7 +429,8 @@ def cmd_evaluate(argv: list[str]) -> int:
     from mqncqr.train import evaluate_run
 
     parser = _Parser(prog="mqncqr evaluate",
-                                     description="Evaluate a run's policy (SPEC 5 metrics).")
+                                     description="Evaluate a run's policy (mean, worst-0.1, "
+                     "normalized scores, violation ratio; see docs/algorithm.md).")
     parser.add_argument("run_dir", help="a run directory written by `mqncqr train`")
     parser.add_argument("--episodes", type=int, default=100, help="evaluation episodes")
     parser.add_argument("--seed", type=_seed, default=None, help="episode seed")
@@ -561,7 +562,7 @@ def cmd_collect(argv: list[str]) -> int:
 
     d = SACConfig()
     parser = _Parser(prog="mqncqr collect", description="A D4RL-style dataset for a Gymnasium "
-                     "v5 env (SPEC 4.3): one SAC run (resumable: rerun the same command), then "
+                     "v5 env (D4RL recipe): one SAC run (resumable: rerun the same command), then "
                      "rollouts of the level's policy. Levels: " + ", ".join(LEVELS) + ".")
     parser.add_argument("--env", required=True, help="Hopper-v5, HalfCheetah-v5, Walker2d-v5")
     parser.add_argument("--level", required=True, choices=LEVELS)
@@ -601,7 +602,8 @@ def cmd_relabel(argv: list[str]) -> int:
     from mqncqr.envs.stochastic import ENV_IDS, TASKS, VARIANTS
 
     parser = _Parser(prog="mqncqr relabel", description="Write a copy of a D4RL-format file "
-                     "with the stochastic rewards of SPEC 4.2 (the input is never modified).")
+                     "with the stochastic rewards of the paper's Section V-B (see "
+                     "docs/algorithm.md; the input is never modified).")
     parser.add_argument("path", help="input D4RL-format or project HDF5 file")
     parser.add_argument("--task", required=True, choices=TASKS)
     parser.add_argument("--variant", default="official", choices=VARIANTS)

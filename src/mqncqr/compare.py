@@ -292,7 +292,8 @@ def _mean_std(values) -> dict | None:
 
 
 def summarize(runs: list[PlannedRun], study: Study) -> dict:
-    """SPEC 7 / 9 results: one row per (dataset, entry), mean and std over its seeds."""
+    """`results.json`'s rows: one row per (dataset, entry), mean and std over its seeds
+    (docs/algorithm.md#the-run-directory-and-the-command-line)."""
     rows, per_run = [], []
     for group in dict.fromkeys(p.group for p in runs):
         members = [p for p in runs if p.group == group]

@@ -1,4 +1,4 @@
-"""Training diagnostics of SPEC 5 (Section V-C of the paper), pure functions of quantiles."""
+"""Training diagnostics (Section V-C; docs/algorithm.md), pure functions of quantiles."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Evaluation of a policy on a (risky) environment: the SPEC 5 metrics."""
+"""Evaluation of a policy on a (risky) environment
+(docs/algorithm.md#evaluation-metrics-and-diagnostics)."""
 
 from __future__ import annotations
 
@@ -53,7 +54,7 @@ def run_episodes(env, policy, episodes: int, seed: int, max_steps: int):
 
 def evaluate(env, policy, episodes: int = 100, seed: int = 0, max_steps: int = 1000,
              reference: tuple | None = None, with_returns: bool = False) -> dict:
-    """SPEC 5 keys; normalized scores only where `reference` = (random, expert) is known.
+    """The EVAL_KEYS; normalized scores (eq. 22) only where `reference` = (random, expert) is known.
     With `with_returns`, also the per-episode returns under `returns`."""
     returns, risky, lengths, means = run_episodes(env, policy, episodes, seed, max_steps)
     mean, worst = float(returns.mean()), worst_fraction_mean(returns, 0.1)

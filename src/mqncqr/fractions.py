@@ -1,4 +1,4 @@
-"""Quantile fraction schemes (SPEC 2.1).
+"""Quantile fraction schemes (docs/algorithm.md#quantile-fractions).
 
 A critic is always evaluated at a *sorted* vector of fractions per sample. Every scheme
 returns a :class:`Fractions` record: the fractions ``tau`` (the midpoints tau_hat), their

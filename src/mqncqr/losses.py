@@ -1,4 +1,5 @@
-"""Losses: the quantile Huber TD loss (SPEC 2.3) and the conservative penalties (SPEC 2.4).
+"""Losses: the quantile Huber TD loss (eq. 18-20) and the conservative penalties
+(eq. 15 and docs/algorithm.md#the-cqr-penalty).
 
 Small pure functions of arrays; the algorithm modules decide what to feed them.
 """
@@ -30,7 +31,7 @@ def quantile_huber_loss(z_pred, tau_pred, z_target, target_weights, kappa: float
 
 
 def cql_gap(z_ood, log_q, z_data):
-    """CQL(H) gap of SPEC 2.4 for one critic.
+    """CQL(H) gap (docs/algorithm.md#the-cqr-penalty) for one critic.
 
     z_ood: [B, M] Z at tau_c for M sampled actions; log_q: [B, M] their log-densities (detached);
     z_data: [B, N] Z of the dataset action at the prediction fractions.

@@ -1,4 +1,5 @@
-"""Networks: the IQN and MQN critics and the tanh-Gaussian actor (SPEC 2.2, 2.5).
+"""Networks: the IQN and MQN critics and the tanh-Gaussian actor (eq. 12-14;
+docs/algorithm.md#the-critics).
 
 Networks are built from shapes only. Every critic evaluates a *sorted* set of fractions per
 input; reading quantiles anywhere else (single fractions, sets on (0, eta)) goes through

@@ -1,4 +1,5 @@
-"""Distortion risk measures and their estimators from a quantile critic (SPEC 2.5).
+"""Distortion risk measures and their estimators from a quantile critic (eq. 5, 21;
+docs/algorithm.md#the-actor-and-its-risk-measures).
 
 A risk measure is a distortion g of the fraction distribution: rho(Z) = E_{u~U(0,1)} Z_{g(u)}.
 CVaR_eta is g(u) = eta * u. Two ways to estimate it from a critic:

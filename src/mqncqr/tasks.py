@@ -94,7 +94,7 @@ POINTMASS_CONFIG = (("hidden", 64), ("actor_hidden", 64), ("n_quantiles", 16),
 BUILTIN = ("pointmass", "two-paths", "two-paths-L")
 
 
-# D4RL reference returns (random, expert), SPEC 5
+# D4RL reference returns (random, expert) of eq. 22
 D4RL_REFERENCE = {"Hopper-v5": (-20.272305, 3234.3), "HalfCheetah-v5": (-280.178953, 12135.0),
                   "Walker2d-v5": (1.629008, 4592.3)}
 RISKY_TASKS = {"Hopper-v5": "hopper", "HalfCheetah-v5": "halfcheetah", "Walker2d-v5": "walker2d"}
@@ -141,7 +141,7 @@ def _file_task(spec: str, env_id: str | None, stochastic: str | None,
                          f"{sorted(t for t, e in ENV_IDS.items() if e == env_id)})")
     if variant != "none" and risky_task == "halfcheetah" and "expert" in Path(spec).name \
             and "medium" not in Path(spec).name:
-        risky_task = "halfcheetah-expert"  # its own velocity threshold (SPEC 4.2)
+        risky_task = "halfcheetah-expert"  # its own velocity threshold (Section V-B)
     from mqncqr.data.relabel import ACT_DIMS, OBS_DIMS
 
     dims = OBS_DIMS[RISKY_TASKS[env_id]], ACT_DIMS[RISKY_TASKS[env_id]]

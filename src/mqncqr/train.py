@@ -1,4 +1,5 @@
-"""The fused training loop shared by every algorithm, and the run directory of SPEC 7.
+"""The fused training loop shared by every algorithm, and the run directory
+(docs/algorithm.md#the-run-directory-and-the-command-line).
 
 The dataset is moved to the device once; each compiled call runs `scan_steps` updates in
 one `lax.scan`, drawing minibatch indices inside, and returns metrics averaged over them.
@@ -881,7 +882,7 @@ def load_run(run_dir: str | Path, checkpoint: str = "last"):
 
 def evaluate_run(run_dir: str | Path, episodes: int = 100, seed: int | None = None,
                  checkpoint: str = "last") -> dict:
-    """Evaluate a run's policy and write RUN_DIR/evaluation.json (SPEC 5 keys)."""
+    """Evaluate a run's policy and write RUN_DIR/evaluation.json (`evaluate.EVAL_KEYS`)."""
     from mqncqr.tasks import get_task, is_builtin
 
     if episodes < 1:

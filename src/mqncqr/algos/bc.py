@@ -1,5 +1,6 @@
 """Behaviour cloning: maximum likelihood of the dataset actions under the tanh-Gaussian
-policy of SPEC 2.5. No critic, no reward: the reference point for what imitation alone gets.
+policy (docs/algorithm.md#the-actor-and-its-risk-measures). No critic, no reward: the
+reference point for what imitation alone gets.
 """
 
 from __future__ import annotations

@@ -23,7 +23,8 @@ def soft_update(target, online, rate: float):
 
 def cql_penalty_actions(key, actor: TanhGaussianActor, actor_params, obs, next_obs, m: int,
                         eps: float = 0.0):
-    """The 3M actions per state of the CQL(H) penalty (SPEC 2.4) and their log-densities.
+    """The 3M actions per state of the CQL(H) penalty (docs/algorithm.md#the-cqr-penalty) and their
+    log-densities.
 
     M uniform in [-1, 1]^A (log q = -A log 2), M from pi(.|s), M from pi(.|s'), all to be
     evaluated at s (eps: `networks.tanh_gaussian_log_prob`'s). Returns action [B, 3M, A] and

@@ -1,5 +1,5 @@
 """CQL (Kumar et al. 2020): SAC with twin scalar Q networks and the CQL(H) penalty of
-SPEC 2.4 on Q. Risk-neutral by nature: it learns the expected return only.
+docs/algorithm.md#the-cqr-penalty on Q. Risk-neutral by nature: it learns the expected return only.
 
 Read top to bottom: config -> state -> critic loss (TD + penalty) -> Lagrange -> actor
 (SAC) -> temperature -> soft target update. It shares the penalty's actions, the gap
@@ -42,7 +42,7 @@ class CQLConfig:
     hidden: int = 256
     """Hidden width of each Q network."""
     q_layers: int = 3
-    """Hidden layers of each Q network (3 x 256, SPEC 3)."""
+    """Hidden layers of each Q network (3 x 256, as in CQL; see docs/algorithm.md)."""
     actor_hidden: int = 256
     """Actor hidden width (two layers)."""
     gamma: float = 0.99
@@ -122,7 +122,7 @@ def init(config: CQLConfig, obs_dim: int, act_dim: int, key) -> TrainState:
 
 
 def penalty_gaps(config: CQLConfig, q_params, obs, actions, ood_action, ood_logq):
-    """CQL(H) gap per Q network (SPEC 2.4) and Q of the dataset actions.
+    """CQL(H) gap per Q network (docs/algorithm.md#the-cqr-penalty) and Q of the dataset actions.
 
     obs [B, S], actions [B, A], ood_action [B, M, A], ood_logq [B, M] -> gaps [E], q [E, B].
     """

@@ -79,7 +79,7 @@ class MQNCQRConfig:
     actor_hidden: int = 256
     """Actor hidden width (two layers)."""
     tanh_log_prob_eps: float = 0.0
-    """The tanh correction of the actor's log-probabilities (SPEC 2.5): 0 computes
+    """The tanh correction of the actor's log-probabilities (see docs/algorithm.md): 0 computes
     log(1 - tanh(u)^2) exactly (default); > 0 computes log(1 - tanh(u)^2 + eps) as the
     released code does, with 1e-6 (`networks.tanh_gaussian_log_prob`)."""
     n_quantiles: int = 32
@@ -112,8 +112,8 @@ class MQNCQRConfig:
     its cosine decay."""
     actor_lr_decay_steps: int = 0
     """Cosine-decay the actor's learning rate from `actor_lr` to 0 over this many updates,
-    from `actor_lr_decay_start` on (0 at and after their end); 0 keeps it constant (SPEC
-    2). Lets the policy settle at the end of a run whose evaluations still swing
+    from `actor_lr_decay_start` on (0 at and after their end); 0 keeps it constant (the
+    paper's). Lets the policy settle at the end of a run whose evaluations still swing
     (docs/pointmass.md)."""
     batch_size: int = 256
     """Minibatch size B."""
@@ -156,7 +156,8 @@ class MQNCQRConfig:
     """Updates at the start in which the actor clones the dataset's actions instead of
     maximising the risk of Z (the release's `use_bc` with `policy_eval_start`; 0 = none)."""
     diagnostics_batch: int = 32
-    """Samples of each minibatch used for the SPEC 5 diagnostics (0 turns them off)."""
+    """Samples of each minibatch used for the training diagnostics (crossing ratio, Z tails; 0
+    turns them off)."""
     penalty_by_fraction: bool = True
     """MQN: read the penalty's quantile (an index of a full sorted set under `count`, tau_c
     through its grid under `width`) one fraction at a time, visiting only the fractions it
@@ -360,7 +361,7 @@ def penalty_values(config: MQNCQRConfig, critic: Critic, params, obs, ood_action
 
 def penalty_gaps(config: MQNCQRConfig, critic: Critic, params, obs, ood_action, ood_logq,
                  fractions: Fractions, index, z_data):
-    """The conservative gap of every critic (SPEC 2.4). -> [E].
+    """The conservative gap of every critic (docs/algorithm.md#the-cqr-penalty). -> [E].
 
     `cql`: E_s[logsumexp_m (Z_k(s, a_m, tau_c) - log q(a_m))] - E[mean_i Z(s, a, tau_i)] of
     the dataset actions (`cql_gap`); `paper` (eq. 15): the mean of Z_k(s, a, tau_c) over the
@@ -542,9 +543,9 @@ def location_gaps(critic: Critic, params, obs, act, ood_action, ood_logq):
 
 def critic_loss_of(critic_params, config: MQNCQRConfig, batch: Batch, pred: Fractions, target,
                    target_weights, ood: tuple, log_alpha_prime):
-    """The critic loss sum_k qr_k + penalty (eq. 18-20 and SPEC 2.4) -> (loss, (mean qr,
-    gaps [E])). target and target_weights [B, N'] (constants); ood: the penalty's (actions
-    [B, M, A], log q [B, M], fractions, index).
+    """The critic loss sum_k qr_k + penalty (eq. 18-20 and docs/algorithm.md#the-cqr-penalty)
+    -> (loss, (mean qr, gaps [E])). target and target_weights [B, N'] (constants); ood: the
+    penalty's (actions [B, M, A], log q [B, M], fractions, index).
 
     The conservative term is linear in the gaps with the same weight on each
     (`gap_weight_in_loss`), so the `cql` gap's data term, whose Z values are the
@@ -726,7 +727,7 @@ def head_diagnostics(critic: Critic, critic_params, batch: Batch, rows: int, key
 
 
 def critic_diagnostics(critic: Critic, critic_params, obs, actions, key) -> dict:
-    """SPEC 5: crossing ratio, Z_low/Z_mean/Z_high on the batch's states and actions, Q of data
+    """Section V-C: crossing ratio, Z_low/Z_mean/Z_high on the batch's states and actions, Q of data
     vs random actions. obs [b, S], actions [b, A]."""
     batch_size, act_dim = actions.shape
     fixed = fixed_fractions(batch_size, 32)

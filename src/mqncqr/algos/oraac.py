@@ -3,7 +3,7 @@ construction instead of by a penalty.
 
 Read top to bottom: config -> state -> behaviour VAE step -> distributional critic step
 (IQN, fractions shared across the batch) -> every `policy_every` updates: the perturbation
-actor maximises the risk of Z, and the targets move. Hyperparameters as in SPEC 3.
+actor maximises the risk of Z, and the targets move. Hyperparameters: docs/algorithm.md#baselines.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ ORAAC_FRACTIONS = "iid"
 
 @dataclasses.dataclass(frozen=True)
 class ORAACConfig:
-    """Every hyperparameter of O-RAAC (SPEC 3)."""
+    """Every hyperparameter of O-RAAC (docs/algorithm.md#baselines)."""
 
     hidden: int = 256
     """IQN critic hidden width H."""
@@ -72,7 +72,8 @@ class ORAACConfig:
     batch_size: int = 128
     """Minibatch size B."""
     diagnostics_batch: int = 32
-    """Samples of each minibatch used for the SPEC 5 diagnostics (0 turns them off)."""
+    """Samples of each minibatch used for the training diagnostics (crossing ratio, Z tails; 0
+    turns them off)."""
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad field."""

@@ -9,8 +9,9 @@
   whichever per-task preset comes with it; a fixed one stays 0.2). One update of it agrees
   with the released code's given the same weights and draws
   (tests/test_released_crosscheck.py, scripts/released_crosscheck.py).
-* `{env}-{level}-neutral` / `{env}-{level}-cvar0.1`: SPEC 2.6, the per-task settings behind
-  the paper's tables (min_z_weight, Lagrange threshold, actor lr, learned temperature).
+* `{env}-{level}-neutral` / `{env}-{level}-cvar0.1`: the per-task settings behind the paper's
+  tables (docs/algorithm.md#per-task-settings-of-the-papers-tables): min_z_weight, Lagrange
+  threshold, actor lr, learned temperature.
 * `mujoco-cpu`: the study protocol for MuJoCo dataset files on a 2-core CPU (small widths,
   N = N' = K = 8, 9 penalty actions, 25,000 updates; docs/stochastic_mujoco.md). Shared by
   every algorithm: each takes the fields its config has, and the run settings (steps,
@@ -26,7 +27,7 @@ RELEASED_CODE = dict(RELEASED, target_policy=True, released_cvar_clip=True, targ
                      layer_norm_eps=1e-5, tanh_log_prob_eps=1e-6, alpha_init=1.0,
                      alpha_lr=None, temperature_first=True)
 
-# (min_z_weight, lagrange threshold (-1 = none), actor lr, learned entropy), SPEC 2.6
+# (min_z_weight, lagrange threshold (-1 = none), actor lr, learned entropy), released code
 PAPER_TASKS = {
     ("halfcheetah", "random"): (1.0, 10.0, 3e-5, True),
     ("halfcheetah", "medium"): (10.0, 10.0, 3e-5, False),

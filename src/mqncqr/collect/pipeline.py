@@ -1,4 +1,5 @@
-"""The D4RL recipe on Gymnasium v5 (SPEC 4.3): one SAC run, then rollouts per level.
+"""The D4RL recipe on Gymnasium v5: one SAC run, then rollouts per level
+(docs/algorithm.md#making-d4rl-style-datasets).
 
 * `expert`: the best evaluated SAC checkpoint (the final one unless training degraded near its
   end); `medium`: the evaluated checkpoint before it whose return is closest to one third of

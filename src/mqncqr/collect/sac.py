@@ -1,4 +1,5 @@
-"""Online SAC on a Gymnasium environment, resumable exactly (SPEC 4.3).
+"""Online SAC on a Gymnasium environment, resumable exactly
+(docs/algorithm.md#making-d4rl-style-datasets).
 
 The update is the project's own (`algos.cql.update` without its penalty: SAC), run on
 minibatches drawn on the device from a replay buffer that also lives there. The host steps
@@ -84,7 +85,8 @@ def _array_text(x: np.ndarray) -> str:
 def make_env(env_id: str):
     """The Gymnasium env, checked: a flat Box observation and a Box action in [-1, 1].
 
-    Unknown ids and unsupported spaces raise ValueError with a one-line message (SPEC 7).
+    Unknown ids and unsupported spaces raise ValueError with a one-line message (the CLI's
+    error rule, docs/algorithm.md#the-run-directory-and-the-command-line).
     """
     import difflib
 

@@ -1,4 +1,5 @@
-"""Reading and writing datasets (SPEC 4.1): D4RL HDF5, Minari, and the project's own file.
+"""Reading and writing datasets: D4RL HDF5, Minari, and the project's own file
+(docs/algorithm.md#dataset-files).
 
 Every reader returns the one in-memory `TransitionDataset` the trainers use, and every
 problem with a file becomes a `DatasetError` that names the file, the key and what is wrong.

@@ -1,4 +1,5 @@
-"""Offline relabelling of a D4RL-style dataset with the SPEC 4.2 risky event.
+"""Offline relabelling of a D4RL-style dataset with the paper's risky event
+(Section V-B, docs/algorithm.md#stochastic-mujoco).
 
 Consistent with the live wrapper `mqncqr.envs.stochastic.RiskyLocomotion`:
 

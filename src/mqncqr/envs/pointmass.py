@@ -1,7 +1,8 @@
-"""Risky PointMass (after CODAC; SPEC 4.4): reach a goal, past a disk where costs strike.
+"""Risky PointMass (after CODAC): reach a goal, past a disk where costs strike
+(docs/algorithm.md#built-in-tasks).
 
 A point moves in [0, 1]^2 from near (0.9, 0.9) to the goal (0.1, 0.1). Each step it moves by
-`step_size * a` for an action a in [-1, 1]^2 (so SPEC's [-0.1, 0.1]^2 in position units) and
+`step_size * a` for an action a in [-1, 1]^2 (so [-0.1, 0.1]^2 in position units) and
 is clipped to the square. Reward: -||pos - goal|| - 0.1 per step, and inside the risk disk,
 with probability `hit_prob` per step, an extra `-hit_cost`. The episode terminates within
 `goal_radius` of the goal and is cut (a timeout, not a terminal) after `max_steps` steps.

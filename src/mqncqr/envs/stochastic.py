@@ -1,4 +1,4 @@
-"""Stochastic (risk-sensitive) MuJoCo locomotion tasks (SPEC 4.2; ORAAC's benchmark).
+"""Stochastic (risk-sensitive) MuJoCo locomotion tasks (Section V-B; ORAAC's benchmark).
 
 A risky event is a state predicate; in a risky state a cost strikes with probability `prob`:
 
@@ -134,7 +134,7 @@ def to_env_action(action, low, high) -> np.ndarray:
 
 
 class RiskyLocomotion(gym.Wrapper):
-    """Adds the SPEC 4.2 risky event to HalfCheetah-v5, Hopper-v5 or Walker2d-v5.
+    """Adds the paper's risky event (Section V-B) to HalfCheetah-v5, Hopper-v5 or Walker2d-v5.
 
     After each step: risky = x_velocity > threshold (velocity kind) or pitch qpos[2] outside
     (-threshold, threshold) while `is_healthy` (angle kind); one uniform is drawn from the

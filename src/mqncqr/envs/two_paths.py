@@ -1,4 +1,5 @@
-"""Two paths (Fig. 1 of the paper, SPEC 4.4): a task whose return distributions are known.
+"""Two paths (Fig. 1 of the paper): a task whose return distributions are known
+(docs/algorithm.md#built-in-tasks).
 
 The first action's sign picks the path: a < 0 -> path 1 (safe, cost 5 for sure), a >= 0 ->
 path 2 (risky, cost 3 with probability 0.9 and 20 with probability 0.1). Mean -5 vs -4.7,
