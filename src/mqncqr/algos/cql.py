@@ -17,6 +17,7 @@ import optax
 
 from mqncqr.algos.common import (
     cql_penalty_actions,
+    in_warm_up,
     soft_update,
     target_entropy_of,
     temperature_step,
@@ -195,7 +196,8 @@ def update(config: CQLConfig, state: TrainState, batch: Batch, key):
     log_alpha, alpha_opt = state.log_alpha, state.alpha_opt
     if config.learn_alpha:
         log_alpha, alpha_opt = temperature_step(log_alpha, alpha_opt, alpha_tx, logp,
-                                                target_entropy_of(config, act_dim))
+                                                target_entropy_of(config, act_dim),
+                                                hold=in_warm_up(state.step, config.bc_warmup_steps))
 
     new_state = state.replace(
         actor_params=actor_params, critic_params=q_params,
