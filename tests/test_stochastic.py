@@ -9,11 +9,14 @@ import functools
 import gymnasium as gym
 import numpy as np
 import pytest
+from conftest import assert_one_line_error, run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mqncqr.data.dataset import DatasetError
+from mqncqr.data.formats import read_hdf5_arrays, save_hdf5
 from mqncqr.data.relabel import (
+    ACT_DIMS,
     HEALTH,
     OBS_DIMS,
     healthy_from_obs,
@@ -227,6 +230,97 @@ def test_halfcheetah_replay_reproduces_the_recorded_rewards():
     np.testing.assert_allclose(replay["reward_forward"], record["forward"], rtol=0, atol=1e-6)
     result = relabel(d4rl(record), "halfcheetah", seed=0)
     assert result.metadata["replay_reward_max_abs_error"] < 1e-6
+
+
+def test_halfcheetah_resimulated_reward_replaces_the_files():
+    """`halfcheetah_reward="resimulated"` (the release) writes the re-simulated reward into
+    every row, penalized or not; the default keeps the file's own."""
+    params, record = certain_rollout("halfcheetah")
+    data = dict(d4rl(record), rewards=np.zeros_like(record["rewards"]))  # wrong rewards
+    own = relabel(data, "halfcheetah", params=params)
+    resimulated = relabel(data, "halfcheetah", params=params, halfcheetah_reward="resimulated")
+    np.testing.assert_array_equal(resimulated.penalized, own.penalized)
+    assert 0 < own.penalized.sum() < len(own.penalized)
+    loss = params.cost + record["forward"]
+    np.testing.assert_allclose(own.data["rewards"], np.where(own.penalized, -loss, 0.0),
+                               rtol=0, atol=1e-9)
+    np.testing.assert_allclose(resimulated.data["rewards"], record["live_rewards"], rtol=0,
+                               atol=1e-6)
+    assert own.metadata["halfcheetah_reward"] == "file" and "pitch" not in own.metadata
+    assert resimulated.metadata["halfcheetah_reward"] == "resimulated"
+
+
+def synthetic_poses(task: str, rows: int, seed: int) -> dict:
+    """Rows of `task` whose heights and pitches reach beyond v5's health limits, with
+    `next_observations` unrelated to the next row."""
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(0.0, 1.0, (2, rows, OBS_DIMS[task])).astype(np.float32)
+    obs[:, :, 0] = rng.uniform(0.3, 2.5, (2, rows))
+    obs[:, :, 1] = rng.uniform(-1.5, 1.5, (2, rows)) * HEALTH[task]["angle"][1]
+    return dict(observations=obs[0], next_observations=obs[1],
+                actions=rng.uniform(-1, 1, (rows, ACT_DIMS[task])).astype(np.float32),
+                rewards=rng.normal(0, 1, rows).astype(np.float32),
+                terminals=(rng.random(rows) < 0.1).astype(np.float32),
+                timeouts=np.zeros(rows, np.float32))
+
+
+@pytest.mark.parametrize("task, seed", [("hopper", 0), ("walker2d", 1)])
+def test_current_pitch_reads_the_rows_own_angle_without_a_health_check(task, seed):
+    """`pitch="current"` (the release's and O-RAAC's rule) against NumPy: risky when the
+    row's own obs[1] is outside (-threshold, threshold), healthy or not."""
+    data = synthetic_poses(task, 400, seed)
+    params = dataclasses.replace(PRESETS[(task, "official")], prob=0.5)
+    result = relabel(data, task, params=params, seed=seed + 7, pitch="current")
+    angle = data["observations"][:, 1].astype(np.float64)
+    risky = (angle <= -params.threshold) | (angle >= params.threshold)
+    hit = risky & (np.random.default_rng(seed + 7).random(len(angle)) < 0.5)
+    rewards = data["rewards"].astype(np.float64)
+    np.testing.assert_array_equal(result.risky, risky)
+    np.testing.assert_array_equal(result.penalized, hit)
+    np.testing.assert_array_equal(
+        result.data["rewards"], np.where(hit, rewards - params.cost, rewards).astype(np.float32))
+    unhealthy = ~healthy_from_obs(task, data["observations"])
+    assert (risky & unhealthy).any() and (risky & ~unhealthy).any() and 0 < hit.sum()
+    assert result.metadata["pitch"] == "current" and result.metadata["unknown_next_rows"] == 0
+    assert "halfcheetah_reward" not in result.metadata
+    default = relabel(data, task, params=params, seed=seed + 7)
+    assert default.metadata["pitch"] == "next"
+    assert not np.array_equal(default.risky, result.risky)
+
+
+def test_relabel_rules_are_checked():
+    data = synthetic_hopper(8, 0, with_next=True)
+    with pytest.raises(DatasetError, match="pitch 'bogus'"):
+        relabel(data, "hopper", pitch="bogus")
+    with pytest.raises(DatasetError, match="halfcheetah_reward 'resimulated' does not apply"):
+        relabel(data, "hopper", halfcheetah_reward="resimulated")
+
+
+@pytest.mark.parametrize("flags, needle", [
+    (["--pitch", "bogus"], "argument --pitch: invalid choice: 'bogus'"),
+    (["--halfcheetah-reward", "bogus"], "argument --halfcheetah-reward: invalid choice"),
+    (["--halfcheetah-reward", "file"], "--halfcheetah-reward does not apply to --task hopper"),
+    (["--task", "halfcheetah", "--pitch", "next"], "--pitch does not apply to --task halfc"),
+])
+def test_relabel_cli_refuses_a_bad_rule_in_one_line(flags, needle, tmp_path, capsys):
+    out = tmp_path / "out.hdf5"
+    code, _, err = run_cli(["relabel", str(tmp_path / "in.hdf5"), "--task", "hopper",
+                            "--out", str(out), *flags], capsys)
+    assert_one_line_error(code, err, needle)
+    assert not out.exists()
+
+
+def test_relabel_cli_records_the_pitch_rule(tmp_path, capsys):
+    data = synthetic_poses("hopper", 50, 2)
+    save_hdf5(tmp_path / "in.hdf5", data, {})
+    code, stdout, _ = run_cli(["relabel", str(tmp_path / "in.hdf5"), "--task", "hopper",
+                               "--pitch", "current", "--out", str(tmp_path / "out.hdf5")],
+                              capsys)
+    assert code == 0 and "pitch current" in stdout
+    arrays, meta = read_hdf5_arrays(tmp_path / "out.hdf5")
+    assert meta["stochastic"]["pitch"] == "current"
+    expected = relabel(data, "hopper", pitch="current").data["rewards"]
+    np.testing.assert_array_equal(arrays["rewards"], expected)
 
 
 def synthetic_hopper(rows: int, seed: int, with_next: bool) -> dict:

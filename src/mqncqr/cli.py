@@ -598,7 +598,7 @@ def cmd_collect(argv: list[str]) -> int:
 
 def cmd_relabel(argv: list[str]) -> int:
     from mqncqr.data.formats import check_arrays, read_hdf5_arrays, save_hdf5
-    from mqncqr.data.relabel import relabel
+    from mqncqr.data.relabel import HALFCHEETAH_REWARDS, PITCH_RULES, relabel
     from mqncqr.envs.stochastic import ENV_IDS, TASKS, VARIANTS
 
     parser = _Parser(prog="mqncqr relabel", description="Write a copy of a D4RL-format file "
@@ -609,7 +609,18 @@ def cmd_relabel(argv: list[str]) -> int:
     parser.add_argument("--variant", default="official", choices=VARIANTS)
     parser.add_argument("--seed", type=_seed, default=0, help="seed of the penalty draws")
     parser.add_argument("--out", required=True, help="output HDF5 file (must not exist)")
+    parser.add_argument("--pitch", choices=PITCH_RULES, help="hopper, walker2d: next "
+                        "(default): the pitch of the next observation, while healthy by v5's "
+                        "rule, as the live wrapper; current: the released code's and O-RAAC's "
+                        "rule, the row's own observation with no health check")
+    parser.add_argument("--halfcheetah-reward", choices=HALFCHEETAH_REWARDS, help="halfcheetah: "
+                        "the reward the penalty applies to, the file's own (default) or, as "
+                        "the released code writes every row, the re-simulated one")
     args = parser.parse_args(argv)
+    halfcheetah = args.task.startswith("halfcheetah")
+    if (args.pitch if halfcheetah else args.halfcheetah_reward) is not None:
+        raise CliError(f"{'--pitch' if halfcheetah else '--halfcheetah-reward'} does not "
+                       f"apply to --task {args.task}")
     src, out = Path(args.path), Path(args.out)
     if out.exists() or (src.exists() and out.resolve() == src.resolve()):
         raise CliError(f"{out} exists; relabel never overwrites a file (choose another --out)")
@@ -618,13 +629,15 @@ def cmd_relabel(argv: list[str]) -> int:
     arrays, metadata = read_hdf5_arrays(src)
     check_arrays(arrays, str(src))
     result = relabel(arrays, args.task, args.variant, args.seed, source=str(src),
-                     metadata=metadata)
+                     metadata=metadata, pitch=args.pitch,
+                     halfcheetah_reward=args.halfcheetah_reward)
     meta = dict(metadata, env_id=ENV_IDS[args.task], stochastic=result.metadata,
                 relabelled_from=str(src))
     save_hdf5(out, result.data, meta)
     m = result.metadata
+    rule = f"pitch {m['pitch']}" if "pitch" in m else f"{m['halfcheetah_reward']} reward"
     print(f"wrote {out}: {m['rows']} rows, {m['risky_rows']} risky, {m['penalized_rows']} "
-          f"penalized ({args.task}, {args.variant}, seed {args.seed})")
+          f"penalized ({args.task}, {args.variant}, {rule}, seed {args.seed})")
     return 0
 
 

@@ -9,12 +9,15 @@ Consistent with the live wrapper `mqncqr.envs.stochastic.RiskyLocomotion`:
   evaluated on that observation (see `healthy_from_obs`). The next observation is
   `next_observations` when present, else the next row of the same episode (an episode ends
   at a terminal or timeout row); rows without a known next observation are not risky and
-  keep their reward.
+  keep their reward. `pitch="current"` is the released code's and O-RAAC's rule instead:
+  the pitch of the row's own observation, with no health check (every row is known).
 * halfcheetah: every transition is re-simulated from its observation with HalfCheetah-v5
   (`set_state(qpos=[0, obs[:8]], qvel=obs[8:17])`, then `step(action)`), which gives the
   finite-difference x-velocity and the forward reward exactly (the dynamics do not depend
   on the x position). Actions convention: dataset actions are in [-1, 1] (as D4RL's and this
   project's) and are mapped to the env's box, which for HalfCheetah is [-1, 1] (identity).
+  The penalty applies to the file's own reward (`halfcheetah_reward="file"`), or, as the
+  release writes every row, to the re-simulated reward (`"resimulated"`).
 
 Penalty draws: one uniform per row, in row order, from `np.random.default_rng(seed)`; the
 penalty fires on a risky row whose draw is < prob. The input is never modified.
@@ -44,6 +47,9 @@ from mqncqr.envs.stochastic import (
 OBS_DIMS = {"halfcheetah": 17, "halfcheetah-expert": 17, "hopper": 11, "walker2d": 17}
 ACT_DIMS = {"halfcheetah": 6, "halfcheetah-expert": 6, "hopper": 3, "walker2d": 6}
 REQUIRED = ("observations", "actions", "rewards", "terminals", "timeouts")
+# the choices of `relabel` (and `mqncqr relabel --pitch / --halfcheetah-reward`); first: default
+PITCH_RULES = ("next", "current")  # hopper / walker2d: whose pitch is read (module docstring)
+HALFCHEETAH_REWARDS = ("file", "resimulated")  # halfcheetah: the reward the penalty applies to
 
 # Gymnasium v5's default health rules (hopper_v5.py / walker2d_v5.py); all bounds are strict.
 HEALTH = {
@@ -163,15 +169,21 @@ def validate(data: Mapping, task: str, source: str = "<memory>") -> int:
     return n
 
 
-def risky_events(data: Mapping, task: str, params: RiskyParams) -> dict[str, np.ndarray]:
+def risky_events(data: Mapping, task: str, params: RiskyParams,
+                 pitch: str = "next") -> dict[str, np.ndarray]:
     """-> [T] arrays: `risky` (bool), `forward` (the forward reward the penalty removes, or
-    zeros), `known` (bool, the row's outcome could be evaluated) for validated data."""
+    zeros), `known` (bool, the row's outcome could be evaluated) for validated data; and
+    `replayed_reward` for halfcheetah. `pitch`: one of PITCH_RULES (angle events)."""
     n = len(data["rewards"])
     if params.kind == "velocity":
         sim = replay_halfcheetah(data["observations"], data["actions"])
         return {"risky": velocity_risky(sim["x_velocity"], params.threshold),
                 "forward": sim["reward_forward"], "known": np.ones(n, bool),
                 "replayed_reward": sim["reward"]}
+    if pitch == "current":  # the release's and O-RAAC's rule: this row's pitch, no health check
+        angle = np.asarray(data["observations"], np.float64)[:, 1]
+        return {"risky": angle_risky(angle, params.threshold), "forward": np.zeros(n),
+                "known": np.ones(n, bool)}
     nxt, known = next_observations(data)
     nxt = np.asarray(nxt, np.float64)
     risky = known & angle_risky(nxt[:, 1], params.threshold) & healthy_from_obs(task, nxt)
@@ -195,10 +207,28 @@ def check_not_relabelled(metadata: Mapping, source: str) -> None:
                        "stack the penalties, so relabel the original file instead")
 
 
+def _choice(name: str, value: str | None, choices: tuple[str, ...], applies: bool,
+            task: str, source: str) -> str:
+    """`value` checked against `choices` (None: the default, choices[0]); a value other than
+    the default for a task it does not apply to is refused rather than ignored."""
+    if value is None:
+        return choices[0]
+    if value not in choices:
+        raise DatasetError(f"{source}: {name} {value!r}: choose one of {choices}")
+    if not applies and value != choices[0]:
+        raise DatasetError(f"{source}: {name} {value!r} does not apply to task {task!r}")
+    return value
+
+
 def relabel(data: Mapping, task: str, variant: str = "official", seed: int = 0,
             params: RiskyParams | None = None, source: str = "<memory>",
-            metadata: Mapping | None = None) -> RelabelResult:
+            metadata: Mapping | None = None, pitch: str | None = None,
+            halfcheetah_reward: str | None = None) -> RelabelResult:
     """Relabel `rewards` with the risky event of (task, variant), or of `params` when given.
+
+    `pitch` (hopper, walker2d; PITCH_RULES, default "next") and `halfcheetah_reward`
+    (halfcheetah; HALFCHEETAH_REWARDS, default "file") select the rules of the module
+    docstring; the metadata records the one that applies.
 
     Returns a new dict with every input key (arrays copied; only `rewards` differ, same
     dtype), the risky/penalized flags, and metadata. Raises DatasetError on bad input, and
@@ -206,12 +236,17 @@ def relabel(data: Mapping, task: str, variant: str = "official", seed: int = 0,
     """
     check_not_relabelled(metadata or {}, source)
     params, label = _resolve(task, variant, params, source)
+    angle = params.kind == "angle"
+    pitch = _choice("pitch", pitch, PITCH_RULES, angle, task, source)
+    halfcheetah_reward = _choice("halfcheetah_reward", halfcheetah_reward,
+                                 HALFCHEETAH_REWARDS, not angle, task, source)
     n = validate(data, task, source)
-    events = risky_events(data, task, params)
+    events = risky_events(data, task, params, pitch)
     draws = np.random.default_rng(seed).random(n)  # one per row, in row order
     penalized = events["risky"] & (draws < params.prob)
     rewards = np.asarray(data["rewards"])
-    new_rewards = penalize(rewards, penalized, events["forward"], params)
+    base = events["replayed_reward"] if halfcheetah_reward == "resimulated" else rewards
+    new_rewards = penalize(base, penalized, events["forward"], params)
     out = {k: np.array(v, copy=True) for k, v in data.items()}
     out["rewards"] = new_rewards.astype(rewards.dtype if rewards.dtype.kind == "f"
                                         else np.float64)
@@ -220,7 +255,8 @@ def relabel(data: Mapping, task: str, variant: str = "official", seed: int = 0,
                     rows=int(n), risky_rows=int(events["risky"].sum()),
                     penalized_rows=int(penalized.sum()),
                     unknown_next_rows=int((~events["known"]).sum()),
-                    action_convention="dataset actions in [-1, 1], mapped to the env box")
+                    action_convention="dataset actions in [-1, 1], mapped to the env box",
+                    **({"pitch": pitch} if angle else {"halfcheetah_reward": halfcheetah_reward}))
     if "replayed_reward" in events:
         # how well the re-simulation matches the file (large for data from another simulator)
         gap = np.abs(events["replayed_reward"] - np.asarray(rewards, np.float64))
