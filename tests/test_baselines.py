@@ -23,6 +23,7 @@ from mqncqr.networks import (
     ScalarQ,
     TanhGaussianActor,
     tanh_gaussian_log_prob_of_action,
+    tanh_gaussian_sample,
 )
 
 OBS_DIM, ACT_DIM, BATCH = 3, 2, 8
@@ -228,6 +229,91 @@ def test_cql_without_its_penalty_is_sac():
     assert float(metrics["critic_loss"]) == pytest.approx(2 * float(metrics["td_loss"]))
     assert float(metrics["cql_gap"]) == 0.0
     assert float(new.log_alpha_prime) == float(state.log_alpha_prime)  # no Lagrange step
+
+
+def _adam_first_step(params, grads, lr: float):
+    """Adam's first step from a fresh state, in NumPy: p - lr g / (|g| + 1e-8)."""
+    return jax.tree.map(lambda p, g: np.asarray(p, np.float64) - lr * np.asarray(g, np.float64)
+                        / (np.abs(np.asarray(g, np.float64)) + 1e-8), params, grads)
+
+
+# rates large enough that one critic or temperature step changes the actor's step
+ORDER_CASE = dict(hidden=16, actor_hidden=16, batch_size=BATCH, num_penalty_actions=3,
+                  critic_lr=0.1, actor_lr=1e-2, alpha_lr=0.1)
+
+
+@pytest.mark.parametrize("actor_first", [False, True])
+def test_cql_actor_steps_on_the_q_networks_of_its_order(actor_first):
+    """The actor's step against the Q networks after the critic's step (default) or before it
+    (`actor_first`, the released code's, with the temperature stepped first and its new alpha
+    in the actor's loss): the update against a step made by hand (jax.grad of the SAC loss,
+    the temperature's gradient and Adam's first step in NumPy) with the same draws."""
+    config = cql.CQLConfig(**ORDER_CASE, actor_first=actor_first)
+    state = cql.init(config, OBS_DIM, ACT_DIM, jax.random.PRNGKey(0))
+    batch, key = _batch(0), jax.random.PRNGKey(5)
+    new, metrics = jax.jit(lambda s, b, k: cql.update(config, s, b, k))(state, batch, key)
+    actor, q_net = TanhGaussianActor(ACT_DIM, 16), ScalarQ(16, 3)
+    sample_key = jax.random.split(key, 4)[2]  # the actor's draws in cql.update
+
+    def sample(actor_params):
+        return tanh_gaussian_sample(sample_key, *actor.apply(actor_params, batch.obs))
+
+    # the temperature: -mean(log alpha (log pi - |A|)), one Adam step, in either order
+    grad = -np.mean(np.asarray(sample(state.actor_params)[1], np.float64) - ACT_DIM)
+    log_alpha = float(state.log_alpha) - 0.1 * grad / (abs(grad) + 1e-8)
+    np.testing.assert_allclose(float(new.log_alpha), log_alpha, rtol=0, atol=1e-6)
+    alpha = math.exp(log_alpha if actor_first else float(state.log_alpha))
+    np.testing.assert_allclose(float(metrics["alpha"]), alpha, rtol=1e-6)
+
+    def step(q_params):
+        def loss(actor_params):
+            action, logp = sample(actor_params)
+            q = jnp.minimum(*(q_net.apply(jax.tree.map(lambda p, k=k: p[k], q_params),
+                                          batch.obs, action) for k in range(2)))
+            return jnp.mean(alpha * logp) - jnp.mean(q), jnp.mean(q)
+
+        (_, q_pi), grads = jax.value_and_grad(loss, has_aux=True)(state.actor_params)
+        return _adam_first_step(state.actor_params, grads, 1e-2), float(q_pi)
+
+    reads, other = ((state.critic_params, new.critic_params) if actor_first
+                    else (new.critic_params, state.critic_params))
+    expected, q_pi = step(reads)
+    for got, want in zip(jax.tree.leaves(new.actor_params), jax.tree.leaves(expected),
+                         strict=True):
+        np.testing.assert_allclose(np.asarray(got, np.float64), want, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(float(metrics["risk_value"]), q_pi, rtol=1e-5, atol=1e-6)
+    wrong, wrong_q = step(other)  # the other order's Q networks give another step
+    assert max(np.abs(a - b).max() for a, b in zip(jax.tree.leaves(wrong),
+                                                   jax.tree.leaves(expected), strict=True)) > 1e-3
+    assert abs(wrong_q - q_pi) > 1e-3
+
+
+def test_cql_actor_first_changes_no_critic_step():
+    """The Q networks' TD target and penalty sample the policy as the update starts in both
+    orders: without the learned alpha in the target, the critic's step, the Lagrange step
+    and the targets are the same; the actor's step is not."""
+    results = []
+    for actor_first in (False, True):
+        config = cql.CQLConfig(**ORDER_CASE, actor_first=actor_first, backup_entropy=False)
+        state = cql.init(config, OBS_DIM, ACT_DIM, jax.random.PRNGKey(0))
+        results.append(jax.jit(lambda s, b, k, c=config: cql.update(c, s, b, k))(
+            state, _batch(1), jax.random.PRNGKey(2))[0])
+    default, first = results
+    for name in ("critic_params", "target_critic_params", "log_alpha_prime", "log_alpha"):
+        for a, b in zip(jax.tree.leaves(getattr(default, name)),
+                        jax.tree.leaves(getattr(first, name)), strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+    assert _changed(default.actor_params, first.actor_params)
+
+
+def test_cql_released_preset():
+    from mqncqr.algos.presets import apply_presets
+
+    config = apply_presets(cql.CQLConfig(), ["cql-released", "hopper-medium-neutral"])
+    assert (config.q_layers, config.actor_first, config.target_entropy) == (2, True, -3.0)
+    assert (config.min_z_weight, config.lagrange_threshold, config.actor_lr) == (10.0, 10.0,
+                                                                                3e-5)
+    assert cql.CQLConfig().actor_first is False
 
 
 # ---------------------------------------------------------------- BC

@@ -2,8 +2,9 @@
 docs/algorithm.md#the-cqr-penalty on Q. Risk-neutral by nature: it learns the expected return only.
 
 Read top to bottom: config -> state -> critic loss (TD + penalty) -> Lagrange -> actor
-(SAC) -> temperature -> soft target update. It shares the penalty's actions, the gap
-and the Lagrange rule with MQN-CQR, so the two differ only in the critic.
+(SAC) -> temperature -> soft target update (`actor_first`: the released code's order). It
+shares the penalty's actions, the gap and the Lagrange rule with MQN-CQR, so the two differ
+only in the critic.
 """
 
 from __future__ import annotations
@@ -43,7 +44,8 @@ class CQLConfig:
     hidden: int = 256
     """Hidden width of each Q network."""
     q_layers: int = 3
-    """Hidden layers of each Q network (3 x 256, as in CQL; see docs/algorithm.md)."""
+    """Hidden layers of each Q network (3 x 256, as in CQL; the release's `sac/cql.py` has 2,
+    preset `cql-released`; see docs/algorithm.md)."""
     actor_hidden: int = 256
     """Actor hidden width (two layers)."""
     gamma: float = 0.99
@@ -79,6 +81,16 @@ class CQLConfig:
     bc_warmup_steps: int = 0
     """Updates at the start in which the actor clones the dataset's actions instead of
     maximising Q (CQL's `policy_eval_start`; 0 = none)."""
+    actor_first: bool = False
+    """Update in the released code's order (`sac/cql.py`; preset `cql-released`): (1) the
+    learned temperature, from the log-probabilities of the actor's sample, whose new alpha
+    the actor's loss and the TD target then use; (2) the actor, against the Q networks as
+    the update starts (before their step); (3) the Q networks, whose TD target and penalty
+    actions sample the policy as the update starts (drawn before the actor's step); (4) the
+    Lagrange multiplier, from the gap of the Q networks before their step; (5) the targets.
+    The actor and the Q networks both step from the update's starting parameters. Off
+    (default): the Q networks, the Lagrange multiplier, the actor against the stepped Q
+    networks, the temperature (every part uses the alpha the update starts with), targets."""
     diagnostics_batch: int = 32
     """Samples of each minibatch used for Q of data vs random actions (0 turns them off)."""
 
@@ -134,13 +146,50 @@ def penalty_gaps(config: CQLConfig, q_params, obs, actions, ood_action, ood_logq
 
 
 def update(config: CQLConfig, state: TrainState, batch: Batch, key):
-    """One CQL update: Q networks, Lagrange, actor, temperature, targets. Pure; jit it."""
+    """One CQL update: Q networks, Lagrange, actor, temperature, targets (with `actor_first`
+    temperature, actor, Q networks, Lagrange, targets). Pure; jit it."""
     q_net = config.q_net
     act_dim = batch.actions.shape[1]
     actor = TanhGaussianActor(act_dim, config.actor_hidden)
     actor_tx, critic_tx, alpha_tx, lagrange_tx = _optimizers(config)
     keys = jax.random.split(key, 4)
-    alpha = jnp.exp(state.log_alpha) if config.learn_alpha else jnp.asarray(config.alpha)
+
+    def actor_step(q_params, alpha):
+        """The SAC actor's step: maximise min_k Q_k(s, a) of `q_params` minus the entropy
+        cost. -> (actor params, optimiser state, loss, log pi [B] of its sample, mean Q)."""
+        def actor_loss_fn(actor_params):
+            mean, log_std = actor.apply(actor_params, batch.obs)  # [B, A] each
+            action, logp = tanh_gaussian_sample(keys[2], mean, log_std)
+            q_pi = jnp.mean(jnp.min(ensemble_apply(q_net, q_params, batch.obs, action), axis=0))
+            loss = warm_start_actor_loss(state.step, config.bc_warmup_steps,
+                                         jnp.mean(alpha * logp), q_pi, mean, log_std,
+                                         batch.actions)
+            return loss, (logp, q_pi)
+
+        (loss, (logp, q_pi)), grads = jax.value_and_grad(
+            actor_loss_fn, has_aux=True)(state.actor_params)
+        updates, opt = actor_tx.update(grads, state.actor_opt, state.actor_params)
+        return optax.apply_updates(state.actor_params, updates), opt, loss, logp, q_pi
+
+    def temperature(logp):
+        """The learned temperature's step from log pi [B] of the actor's sample."""
+        if not config.learn_alpha:
+            return state.log_alpha, state.alpha_opt
+        return temperature_step(state.log_alpha, state.alpha_opt, alpha_tx, logp,
+                                target_entropy_of(config, act_dim),
+                                hold=in_warm_up(state.step, config.bc_warmup_steps))
+
+    def alpha_of(log_alpha):
+        return jnp.exp(log_alpha) if config.learn_alpha else jnp.asarray(config.alpha)
+
+    # ---- `actor_first` (the released code): temperature, then the actor on the unstepped Q ----
+    log_alpha, alpha_opt = state.log_alpha, state.alpha_opt
+    if config.actor_first:
+        _, first_logp = tanh_gaussian_sample(  # the sample of the actor's loss (keys[2])
+            keys[2], *actor.apply(state.actor_params, batch.obs))
+        log_alpha, alpha_opt = temperature(first_logp)
+        actor_result = actor_step(state.critic_params, alpha_of(log_alpha))
+    alpha = alpha_of(log_alpha)
 
     # ---- TD target: min over the twin target Q networks ----
     next_action, next_logp = tanh_gaussian_sample(
@@ -179,25 +228,11 @@ def update(config: CQLConfig, state: TrainState, batch: Batch, key):
         lag_update, lagrange_opt = lagrange_tx.update(lag_grad, lagrange_opt)
         log_alpha_prime = optax.apply_updates(log_alpha_prime, lag_update)
 
-    # ---- actor (SAC): maximise min_k Q_k(s, a) minus the entropy cost ----
-    def actor_loss_fn(actor_params):
-        mean, log_std = actor.apply(actor_params, batch.obs)  # [B, A] each
-        action, logp = tanh_gaussian_sample(keys[2], mean, log_std)
-        q_pi = jnp.mean(jnp.min(ensemble_apply(q_net, q_params, batch.obs, action), axis=0))
-        loss = warm_start_actor_loss(state.step, config.bc_warmup_steps, jnp.mean(alpha * logp),
-                                     q_pi, mean, log_std, batch.actions)
-        return loss, (logp, q_pi)
-
-    (actor_loss, (logp, q_policy)), actor_grads = jax.value_and_grad(
-        actor_loss_fn, has_aux=True)(state.actor_params)
-    actor_updates, actor_opt = actor_tx.update(actor_grads, state.actor_opt, state.actor_params)
-    actor_params = optax.apply_updates(state.actor_params, actor_updates)
-
-    log_alpha, alpha_opt = state.log_alpha, state.alpha_opt
-    if config.learn_alpha:
-        log_alpha, alpha_opt = temperature_step(log_alpha, alpha_opt, alpha_tx, logp,
-                                                target_entropy_of(config, act_dim),
-                                                hold=in_warm_up(state.step, config.bc_warmup_steps))
+    # ---- default order: the actor on the stepped Q networks, then the temperature ----
+    if not config.actor_first:
+        actor_result = actor_step(q_params, alpha)
+        log_alpha, alpha_opt = temperature(actor_result[3])  # log pi of the actor's sample
+    actor_params, actor_opt, actor_loss, logp, q_policy = actor_result
 
     new_state = state.replace(
         actor_params=actor_params, critic_params=q_params,

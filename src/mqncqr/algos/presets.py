@@ -9,6 +9,11 @@
   whichever per-task preset comes with it; a fixed one stays 0.2). One update of it agrees
   with the released code's given the same weights and draws
   (tests/test_released_crosscheck.py, scripts/released_crosscheck.py).
+* `cql-released` (the `cql` baseline): what the released code's CQL (`sac/cql.py`) does
+  differently: 2 hidden layers per Q network, its order of updates (`actor_first`), target
+  entropy -3 and the temperature learned at its default actor rate, 3e-5. Give a per-task
+  preset after it for the weight, threshold, actor rate and learned temperature, as the
+  release's `train_offline.py` does.
 * `{env}-{level}-neutral` / `{env}-{level}-cvar0.1`: the per-task settings behind the paper's
   tables (docs/algorithm.md#per-task-settings-of-the-papers-tables): min_z_weight, Lagrange
   threshold, actor lr, learned temperature.
@@ -66,8 +71,10 @@ MUJOCO_CPU = dict(hidden=64, actor_hidden=256, n_quantiles=8, n_target_quantiles
                   n_risk_quantiles=8, num_penalty_actions=3, grid_size=2, batch_size=256,
                   actor_lr=1e-4, target_update_rate=0.02, vae_hidden=(256, 256),
                   perturb_hidden=(64, 64))
-PRESETS = {"released": RELEASED, "released-code": RELEASED_CODE, **_task_presets(),
-           "mujoco-cpu": MUJOCO_CPU}
+# the released code's CQL (`sac/cql.py` there; docs/algorithm.md#baselines)
+CQL_RELEASED = dict(q_layers=2, actor_first=True, target_entropy=-3.0, alpha_lr=3e-5)
+PRESETS = {"released": RELEASED, "released-code": RELEASED_CODE, "cql-released": CQL_RELEASED,
+           **_task_presets(), "mujoco-cpu": MUJOCO_CPU}
 # presets applied to the fields a config has (a protocol for every algorithm), not refused
 SHARED = {"mujoco-cpu"}
 # run settings (RunArgs fields) a preset sets besides the config's: the length of the run
