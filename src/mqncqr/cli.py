@@ -482,7 +482,7 @@ def cmd_plot(argv: list[str]) -> int:
 
 def cmd_compare(argv: list[str]) -> int:
     from mqncqr.algos import ALGORITHMS, get_algorithm
-    from mqncqr.compare import results_markdown, run_study
+    from mqncqr.compare import TrialsFailed, failed_trial, results_markdown, run_study
     from mqncqr.study import cli_study, load_study
     from mqncqr.train import RunArgs, request_cpu_devices
 
@@ -518,7 +518,27 @@ def cmd_compare(argv: list[str]) -> int:
     parser.add_argument("--steps", type=int, help="updates per run (default: the task's)")
     parser.add_argument("--out", required=True, help="folder for the runs and the results")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--backend", choices=("local", "ray"), default="local",
+                        help="local (default): the trials (the seeds of one dataset and "
+                        "algorithm, trained together) one after the other in this process; "
+                        "ray: each trial a Ray task (pip install 'mqncqr[ray]'), the same "
+                        "runs and results, no progress bars; a trial that fails is reported "
+                        "and the others go on, and the exit status is 1")
+    parser.add_argument("--address", help="with --backend ray: an existing Ray cluster "
+                        "(e.g. auto or HOST:6379; default: a Ray instance started here with "
+                        "this machine's CPUs). The --out folder and the dataset files must be "
+                        "on a filesystem every node shares, with mqncqr installed on each")
+    parser.add_argument("--cpus-per-trial", type=float, metavar="N",
+                        help="with --backend ray: the CPUs each trial declares (default: all "
+                        "of a node's, one trial per node at a time)")
     args = parser.parse_args(argv)
+    if args.backend != "ray" and (args.address or args.cpus_per_trial is not None):
+        raise CliError("--address and --cpus-per-trial go with --backend ray")
+    backend = None
+    if args.backend == "ray":
+        from mqncqr.ray_backend import RayBackend
+
+        backend = RayBackend(args.address, args.cpus_per_trial)
     if args.study:
         given = [flag for flag, value in (("--algos", args.algos), ("--preset", args.preset),
                                           ("--set", args.assignments), ("--env", args.env),
@@ -539,15 +559,23 @@ def cmd_compare(argv: list[str]) -> int:
                           args.env, args.stochastic, args.preset, args.assignments)
     if any(get_algorithm(e.algo).split_batch for e in study.entries):  # the runs' auto,
         request_cpu_devices(2)  # before JAX starts: 2, measured not to slow the 1-device runs
-    results = run_study(study, args.out, progress=not args.no_progress,
-                        log=lambda m: print(m, flush=True),
-                        command=" ".join(["mqncqr", "compare", *argv]), only=tuple(args.only))
-    print(results_markdown(results), end="")
-    for name in ("results.md", "results.json"):
-        print(f"wrote {Path(args.out) / name}")
-    for figure in results.get("figures", []):
-        print(f"wrote {figure}")
-    return 0
+    try:
+        results = run_study(study, args.out, progress=not args.no_progress,
+                            log=lambda m: print(m, flush=True),
+                            command=" ".join(["mqncqr", "compare", *argv]),
+                            only=tuple(args.only), backend=backend)
+    except TrialsFailed as err:
+        failed = [f.record() for f in err.failures]
+    else:
+        failed = results.get("failed", [])
+        print(results_markdown(results), end="")
+        for name in ("results.md", "results.json"):
+            print(f"wrote {Path(args.out) / name}")
+        for figure in results.get("figures", []):
+            print(f"wrote {figure}")
+    for f in failed:  # one line per failed trial
+        print(f"mqncqr: trial failed: {failed_trial(f)}", file=sys.stderr)
+    return 1 if failed else 0
 
 
 # the SACConfig fields `collect` sets from flags of other names, or none (batch_size...)

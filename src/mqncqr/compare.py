@@ -6,6 +6,9 @@ same data, seeds, step count and evaluation episodes. The seeds of one (dataset,
 together in one vmapped program (`train.train_seeds`). Runs live in OUT/runs/LABEL-seedS
 (a study file's: OUT/runs/DATASET/LABEL-seedS); finished ones are skipped, interrupted ones
 resume from their last checkpoint, and a directory made with other settings is refused.
+Training is one pluggable step (`run_study`'s `backend`): `train_locally` trains the trials
+one after the other in this process, `ray_backend.RayBackend` as Ray tasks; planning,
+skipping, tabulating and writing the results are the same for both.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import numpy as np
 
 from mqncqr.algos import get_algorithm
 from mqncqr.io import read_json, write_bytes_atomic, write_json_atomic
-from mqncqr.study import Study, StudyError, cli_study, entry_presets
+from mqncqr.study import DatasetSpec, Study, StudyError, cli_study, entry_presets
 from mqncqr.tasks import get_task
 from mqncqr.train import (
     LOCK_FILE,
@@ -165,15 +168,120 @@ def _check_study_dir(study: Study, out: Path) -> None:
                              + "); use another --out")
 
 
-def _groups(runs: list[PlannedRun], states: list[str], vmap_seeds: bool):
+@dataclasses.dataclass(frozen=True)
+class Trial:
+    """One training job: the seeds of one (dataset, entry) in one state ('new' or 'resume'),
+    trained in one `train_seeds` call (one trial per seed where the study does not vmap
+    seeds). `announce`: the lines a backend logs as it starts it."""
+    state: str
+    members: tuple[PlannedRun, ...]
+    spec: DatasetSpec
+    announce: tuple[str, ...] = ()
+
+    @property
+    def name(self) -> str:
+        first = self.members[0]
+        return _trial_name(first.dataset, first.label or first.algo,
+                           [p.seed for p in self.members])
+
+
+def _trial_name(dataset: str | None, label: str, seeds) -> str:
+    where = f"{dataset} " if dataset else ""
+    return f"{where}{label} seed{'s' * (len(seeds) > 1)} {' '.join(str(s) for s in seeds)}"
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialFailure:
+    """A trial that raised (a backend that goes on with the others reports it)."""
+    trial: Trial
+    error: str  # "ExceptionType: message"
+
+    def record(self) -> dict:
+        first = self.trial.members[0]
+        return {"dataset": first.dataset, "label": first.label,
+                "seeds": [p.seed for p in self.trial.members], "error": self.error}
+
+
+def failed_trial(record: dict) -> str:
+    """A failed trial's line (`TrialFailure.record`): DATASET LABEL seeds S...: its error."""
+    return f"{_trial_name(record['dataset'], record['label'], record['seeds'])}: {record['error']}"
+
+
+class TrialsFailed(RuntimeError):
+    """Every trial that was to train failed and no run of the study is finished: nothing to
+    tabulate. `failures`: one line each in the message."""
+
+    def __init__(self, failures: list[TrialFailure]):
+        self.failures = failures
+        super().__init__("; ".join(failed_trial(f.record()) for f in failures))
+
+
+def _trials(runs: list[PlannedRun], states: list[str], study: Study) -> list[Trial]:
     """Runs to train together: the seeds of one (dataset, entry) in the same state."""
     groups = {}
     for planned, state in zip(runs, states, strict=True):
         if state in ("done", "diverged"):
             continue
-        key = (planned.group, state) if vmap_seeds else (planned.group, state, planned.seed)
+        key = ((planned.group, state) if study.vmap_seeds
+               else (planned.group, state, planned.seed))
         groups.setdefault(key, []).append(planned)
-    return [(key[1], members) for key, members in groups.items()]
+    index = {id(p): i for i, p in enumerate(runs)}
+    trials = []
+    for key, members in groups.items():
+        state = key[1]
+        together = (f" (seeds {' '.join(str(p.seed) for p in members)} in one program)"
+                    if len(members) > 1 else "")
+        trials.append(Trial(state, tuple(members), next(
+            d for d in study.datasets if d.name == members[0].dataset), tuple(
+            f"[{index[id(p)] + 1}/{len(runs)}] {_name(p)}: "
+            f"{'resuming' if state == 'resume' else 'training'} -> {p.path}{together}"
+            for p in members)))
+    return trials
+
+
+def make_dataset(trial: Trial):
+    """The trial's dataset, as its task makes it."""
+    first = trial.members[0]
+    return first.task.make_dataset(first.run.dataset_size or first.task.default_size,
+                                   first.run.dataset_seed)
+
+
+def train_trial(trial: Trial, dataset=None, log: Callable[[str], None] = print) -> None:
+    """Train one trial into its run directories (`dataset`: made here if not given). A run
+    that diverges is kept with its error in DIVERGED (a rerun does not retry it). The same
+    code for every backend: in this process or in a Ray worker."""
+    if trial.members[0].task is None:  # sent to a worker without it: made again there
+        task = get_task(trial.spec.path, trial.spec.env, trial.spec.stochastic)
+        trial = dataclasses.replace(trial, members=tuple(
+            dataclasses.replace(p, task=task) for p in trial.members))
+    first = trial.members[0]
+    try:
+        train_seeds(get_algorithm(first.algo), first.config, [p.run for p in trial.members],
+                    make_dataset(trial) if dataset is None else dataset, first.task,
+                    [p.path for p in trial.members], resume=trial.state == "resume")
+    except TrainingDiverged as err:  # reported; the study goes on with the other cells
+        log(f"{_name(first)}: {err}")
+        for p in trial.members:  # not retried by a rerun: the same seeds diverge the same way
+            p.path.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(p.path / DIVERGED, {"error": str(err)})
+    except TrainingInterrupted as err:
+        raise TrainingInterrupted(
+            f"{_name(first)}: {str(err).split(';')[0]}; run the same `mqncqr compare` "
+            "command again to continue (finished runs are skipped, this one "
+            "resumes)") from None
+
+
+def train_locally(trials: list[Trial], log: Callable[[str], None]) -> list[TrialFailure]:
+    """The local backend: the trials one after the other in this process (one dataset in
+    memory at a time); an error other than divergence stops the study."""
+    data = {}
+    for trial in trials:
+        for line in trial.announce:
+            log(line)
+        if trial.spec.name not in data:
+            data = {trial.spec.name: make_dataset(trial)}  # one at a time
+        train_trial(trial, data[trial.spec.name], log)
+    return []
 
 
 def compare(algos, dataset: str, risk: str, seeds, steps: int | None, out,
@@ -185,10 +293,12 @@ def compare(algos, dataset: str, risk: str, seeds, steps: int | None, out,
 
 
 def run_study(study: Study, out, progress: bool = True, log: Callable[[str], None] = print,
-              command: str | None = None, only=()) -> dict:
+              command: str | None = None, only=(), backend=None) -> dict:
     """Train what is missing (the seeds of one dataset and entry in one vmapped program),
     then write OUT/results.json, results.md and the learning curves (one figure per
-    dataset)."""
+    dataset). `backend(trials, log)` trains the trials and returns the ones that failed
+    (default `train_locally`); their runs are left out of the tables and listed under
+    "failed" (raises TrialsFailed if no run of the study is finished)."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file; compare writes a folder of runs there")
@@ -198,53 +308,29 @@ def run_study(study: Study, out, progress: bool = True, log: Callable[[str], Non
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "study.json", dict(json.loads(json.dumps(study.settings())),
                                                source=study.source))
-    index = {id(p): i for i, p in enumerate(runs)}
-    for planned, state in zip(runs, states, strict=True):
+    for i, (planned, state) in enumerate(zip(runs, states, strict=True)):
         if state == "done":
-            log(f"[{index[id(planned)] + 1}/{len(runs)}] {_name(planned)}: finished earlier, "
-                "skipped")
+            log(f"[{i + 1}/{len(runs)}] {_name(planned)}: finished earlier, skipped")
         elif state == "diverged":
-            log(f"[{index[id(planned)] + 1}/{len(runs)}] {_name(planned)}: diverged earlier "
+            log(f"[{i + 1}/{len(runs)}] {_name(planned)}: diverged earlier "
                 f"({planned.path / DIVERGED}; move the directory away to train it again), "
                 "skipped")
-    data = {}
-    for state, members in _groups(runs, states, study.vmap_seeds):
-        first = members[0]
-        spec = next(d for d in study.datasets if d.name == first.dataset)
-        together = (f" (seeds {' '.join(str(p.seed) for p in members)} in one program)"
-                    if len(members) > 1 else "")
-        for p in members:
-            log(f"[{index[id(p)] + 1}/{len(runs)}] {_name(p)}: "
-                f"{'resuming' if state == 'resume' else 'training'} -> {p.path}{together}")
-        task = first.task
-        if spec.name not in data:
-            data = {spec.name: task.make_dataset(first.run.dataset_size or task.default_size,
-                                                 first.run.dataset_seed)}  # one at a time
-        try:
-            train_seeds(get_algorithm(first.algo), first.config, [p.run for p in members],
-                        data[spec.name], task, [p.path for p in members],
-                        resume=state == "resume")
-        except TrainingDiverged as err:  # reported; the study goes on with the other cells
-            log(f"{_name(first)}: {err}")
-            for p in members:  # not retried by a rerun: the same seeds diverge the same way
-                p.path.mkdir(parents=True, exist_ok=True)
-                write_json_atomic(p.path / DIVERGED, {"error": str(err)})
-        except TrainingInterrupted as err:
-            raise TrainingInterrupted(
-                f"{_name(first)}: {str(err).split(';')[0]}; run the same `mqncqr compare` "
-                "command again to continue (finished runs are skipped, this one "
-                "resumes)") from None
+    failures = (backend or train_locally)(_trials(runs, states, study), log)
     tabulated = study_runs(study, out, runs)
-    failed = []
+    diverged = []
     for p in tabulated:
         if (p.path / DIVERGED).is_file() and not (p.path / "summary.json").is_file():
-            failed.append({"dataset": p.dataset, "label": p.label, "seed": p.seed,
-                           "error": read_json(p.path / DIVERGED).get("error")})
+            diverged.append({"dataset": p.dataset, "label": p.label, "seed": p.seed,
+                             "error": read_json(p.path / DIVERGED).get("error")})
     finished = [p for p in tabulated if (p.path / "summary.json").is_file()]
+    if not finished and failures:
+        raise TrialsFailed(failures)
     if not finished:
-        raise TrainingDiverged("every run diverged: " + "; ".join(f["error"] for f in failed))
+        raise TrainingDiverged("every run diverged: " + "; ".join(f["error"] for f in diverged))
     results = summarize(finished, study)
-    results["diverged"] = failed
+    results["diverged"] = diverged
+    if failures:  # the key only where a trial failed: else the same file for every backend
+        results["failed"] = [f.record() for f in failures]
     if command:
         results = {"command": command, **results}
     write_json_atomic(out / "results.json", results)
@@ -364,6 +450,8 @@ def results_markdown(results: dict) -> str:
     for f in results.get("diverged", []):
         lines += [f"**Diverged**: {f['dataset'] or ''} {f['label']} seed {f['seed']}: "
                   f"{f['error']}", ""]
+    for f in results.get("failed", []):
+        lines += [f"**Failed**: {failed_trial(f)}", ""]
     lines += ["## Runs", "",
               "| dataset | algo | seed | mean return | worst-0.1 return | violation ratio | "
               "best eval step | train time (s) |", "|---|---|---|---|---|---|---|---|"]
