@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The stochastic-MuJoCo study's compute, in order, resumable (rerun it after a stop): the
-# datasets, the protocol's gate, then the table and the penalty comparison cell by cell; each
-# finished piece's small outputs are copied into docs/results/ (scripts/export_study.py) for
-# committing. Runs live in runs/ (ignored). See docs/stochastic_mujoco.md.
+# hopper-medium data, the protocol's gate, then the table and the penalty comparison cell by
+# cell, then the other datasets. Each finished piece's small outputs are copied into
+# docs/results/ (scripts/export_study.py) for committing. Runs live in runs/ (ignored).
+# See docs/stochastic_mujoco.md.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RESULTS=docs/results/stochastic_mujoco
@@ -20,21 +21,25 @@ if rows["cql"] < rows["bc"]:
              "grow the protocol first (docs/stochastic_mujoco.md)")
 EOF
 
-cells=(hopper-medium/mqn-cqr hopper-medium/cql)
-for cell in "${cells[@]}"; do
-  mqncqr compare --study studies/stochastic_mujoco.toml --only "$cell" \
-    --out runs/stochastic_mujoco --no-progress
-  python scripts/export_study.py runs/stochastic_mujoco "$RESULTS/table"
-done
-mqncqr compare --study studies/hopper_medium_penalty.toml --only hopper-medium/mqn-cqr-location \
-  --out runs/penalty --no-progress
-python scripts/export_study.py runs/penalty "$RESULTS/penalty"
+table() {  # cells of the table, one `--only` each
+  for cell in "$@"; do
+    mqncqr compare --study studies/stochastic_mujoco.toml --only "$cell" \
+      --out runs/stochastic_mujoco --no-progress
+    python scripts/export_study.py runs/stochastic_mujoco "$RESULTS/table"
+  done
+}
+penalty() {  # the penalty comparison's cells beyond the table's mqn-cqr (the `cql` gap)
+  for label in "$@"; do
+    mqncqr compare --study studies/hopper_medium_penalty.toml \
+      --only "hopper-medium/$label" --out runs/penalty --no-progress
+    python scripts/export_study.py runs/penalty "$RESULTS/penalty"
+  done
+}
+
+table hopper-medium/mqn-cqr hopper-medium/cql hopper-medium/bc
+penalty mqn-cqr-location
+table hopper-medium/iqn-cqr hopper-medium/oraac hopper-medium/mqn-cqr-released
+penalty mqn-cqr-none mqn-cqr-paper
 
 python scripts/make_datasets.py --no-progress  # the other datasets
-for cell in hopper-medium/mqn-cqr-released hopper-medium/iqn-cqr hopper-medium/oraac \
-            hopper-medium/bc halfcheetah-medium walker2d-medium hopper-medium-replay \
-            hopper-expert; do
-  mqncqr compare --study studies/stochastic_mujoco.toml --only "$cell" \
-    --out runs/stochastic_mujoco --no-progress
-  python scripts/export_study.py runs/stochastic_mujoco "$RESULTS/table"
-done
+table halfcheetah-medium walker2d-medium hopper-medium-replay hopper-expert

@@ -109,18 +109,3 @@ def test_negative_warm_up_is_refused():
         with pytest.raises(ValueError, match="bc_warmup_steps"):
             module.init(dataclasses.replace(config, bc_warmup_steps=-1), OBS_DIM, ACT_DIM,
                         jax.random.PRNGKey(0))
-
-
-def test_the_temperature_is_held_during_the_warm_up_and_learned_after(algo):
-    module, config, _ = algo
-    learned = dataclasses.replace(config, learn_alpha=True, alpha=0.2, bc_warmup_steps=3)
-    step = jax.jit(lambda s, b, k: module.update(learned, s, b, k))
-    state = module.init(learned, OBS_DIM, ACT_DIM, jax.random.PRNGKey(0))
-    batch, key = _batch(2), jax.random.PRNGKey(5)
-    held, _ = step(state, batch, key)
-    assert float(held.log_alpha) == float(state.log_alpha)
-    for x, y in zip(jax.tree.leaves(held.alpha_opt), jax.tree.leaves(state.alpha_opt),
-                    strict=True):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    after, _ = step(state.replace(step=jnp.asarray(3, jnp.int32)), batch, key)
-    assert float(after.log_alpha) != float(state.log_alpha)

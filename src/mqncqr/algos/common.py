@@ -45,26 +45,13 @@ def cql_penalty_actions(key, actor: TanhGaussianActor, actor_params, obs, next_o
 
 
 def temperature_step(log_alpha, alpha_opt, tx: optax.GradientTransformation, logp,
-                     target_entropy: float, hold=False):
+                     target_entropy: float):
     """One Adam step on log alpha towards the target entropy (SAC): minimise
-    -mean(log_alpha * (log pi + target_entropy)), log pi held constant.
-
-    hold (a bool, traced or not): return log alpha and its optimiser state unchanged (the
-    behaviour-cloning warm start, `in_warm_up`)."""
+    -mean(log_alpha * (log pi + target_entropy)), log pi held constant."""
     entropy_gap = jax.lax.stop_gradient(logp + target_entropy)  # [B]
     grad = jax.grad(lambda la: -jnp.mean(la * entropy_gap))(log_alpha)
-    update, new_opt = tx.update(grad, alpha_opt)
-    new_log_alpha = optax.apply_updates(log_alpha, update)
-    if hold is False:
-        return new_log_alpha, new_opt
-    keep = lambda old, new: jnp.where(hold, old, new)  # noqa: E731
-    return keep(log_alpha, new_log_alpha), jax.tree.map(keep, alpha_opt, new_opt)
-
-
-def in_warm_up(step, warmup_steps: int):
-    """Whether update `step` is in the behaviour-cloning warm start: False (a Python bool)
-    without one, else a traced bool."""
-    return False if warmup_steps <= 0 else step < warmup_steps
+    update, alpha_opt = tx.update(grad, alpha_opt)
+    return optax.apply_updates(log_alpha, update), alpha_opt
 
 
 def warm_start_actor_loss(step, warmup_steps: int, entropy_cost, objective, mean, log_std,
@@ -72,7 +59,6 @@ def warm_start_actor_loss(step, warmup_steps: int, entropy_cost, objective, mean
     """The actor's loss with the optional behaviour-cloning warm start of CQL and the
     authors' release (`policy_eval_start` with `use_bc` there): for the first `warmup_steps`
     updates the critic's objective is replaced by the log-likelihood of the dataset actions.
-    (Unlike the release, the temperature is held during it: `temperature_step`'s `hold`.)
 
     step: the update's index (before it); entropy_cost: mean alpha log pi of the actor's own
     sample; objective: the critic's value it maximises (mean over states); mean, log_std
@@ -80,11 +66,10 @@ def warm_start_actor_loss(step, warmup_steps: int, entropy_cost, objective, mean
     warmup_steps = 0 leaves entropy_cost - objective untouched.
     """
     loss = entropy_cost - objective
-    warm = in_warm_up(step, warmup_steps)
-    if warm is False:
+    if warmup_steps <= 0:
         return loss
     log_likelihood = jnp.mean(tanh_gaussian_log_prob_of_action(actions, mean, log_std))
-    return jnp.where(warm, entropy_cost - log_likelihood, loss)
+    return jnp.where(step < warmup_steps, entropy_cost - log_likelihood, loss)
 
 
 def target_entropy_of(config, act_dim: int) -> float:

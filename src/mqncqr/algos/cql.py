@@ -18,7 +18,6 @@ import optax
 
 from mqncqr.algos.common import (
     cql_penalty_actions,
-    in_warm_up,
     soft_update,
     target_entropy_of,
     temperature_step,
@@ -176,8 +175,7 @@ def update(config: CQLConfig, state: TrainState, batch: Batch, key):
         if not config.learn_alpha:
             return state.log_alpha, state.alpha_opt
         return temperature_step(state.log_alpha, state.alpha_opt, alpha_tx, logp,
-                                target_entropy_of(config, act_dim),
-                                hold=in_warm_up(state.step, config.bc_warmup_steps))
+                                target_entropy_of(config, act_dim))
 
     def alpha_of(log_alpha):
         return jnp.exp(log_alpha) if config.learn_alpha else jnp.asarray(config.alpha)

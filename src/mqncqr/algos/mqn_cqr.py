@@ -18,7 +18,6 @@ from flax import struct
 from mqncqr.algos.common import (
     cql_penalty_actions,
     deterministic_action,
-    in_warm_up,
     soft_update,
     target_entropy_of,
     temperature_step,
@@ -605,8 +604,7 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
         _, logp = tanh_gaussian_sample(keys[7], *actor.apply(state.actor_params, batch.obs),
                                        eps=eps)
         log_alpha, alpha_opt = temperature_step(log_alpha, alpha_opt, alpha_tx, logp,
-                                                target_entropy_of(config, act_dim),
-                                                hold=in_warm_up(state.step, config.bc_warmup_steps))
+                                                target_entropy_of(config, act_dim))
     alpha = jnp.exp(log_alpha) if config.learn_alpha else jnp.asarray(config.alpha)
 
     # ---- TD target (eq. 18): min over the twin target critics, per fraction ----
@@ -678,8 +676,7 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
     # ---- entropy temperature (unless stepped first) ----
     if config.learn_alpha and not config.temperature_first:
         log_alpha, alpha_opt = temperature_step(log_alpha, alpha_opt, alpha_tx, logp,
-                                                target_entropy_of(config, act_dim),
-                                                hold=in_warm_up(state.step, config.bc_warmup_steps))
+                                                target_entropy_of(config, act_dim))
 
     rate = config.target_update_rate
     new_state = TrainState(
