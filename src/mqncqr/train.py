@@ -91,6 +91,13 @@ class RunArgs:
     a CPU with 2 or more cores, 2, 4 or 8 CPU devices for the algorithms measured to gain
     (MQN-CQR, IQN-CQR), by their update's size and the CPU's L2 cache
     (`auto_split_devices`), else 1."""
+    wandb: bool = False
+    """Mirror the TensorBoard scalars and the summary to Weights & Biases (pip install
+    'mqncqr[wandb]'): a W&B run per run directory, in RUN_DIR/wandb, continued by --resume;
+    WANDB_MODE=offline needs no account (`wandb sync` uploads later). A W&B failure is said
+    in one line and the run goes on without it."""
+    wandb_project: str = "mqncqr"
+    """The W&B project of --wandb."""
 
     def validate(self) -> None:
         for name in ("steps", "scan_steps", "final_episodes", "checkpoint_every"):
@@ -494,7 +501,7 @@ class _RunHost:
         if vmapped_seeds:
             record["vmapped_with_seeds"] = list(vmapped_seeds)
         self.record = record
-        self.progress_log = self.eval_log = self.writer = None
+        self.progress_log = self.eval_log = self.writer = self.mirror = None
         self.last_eval = None
         self.saved_step = None  # of checkpoints/last.msgpack, once there is one
 
@@ -522,6 +529,10 @@ class _RunHost:
         # after the logs were read back: a resume refused for a damaged log leaves the
         # run's config.json as it was
         write_json_atomic(self.out / "config.json", self.record)
+        if self.run.wandb:
+            from mqncqr.wandb_sink import WandbSink
+
+            self.mirror = WandbSink(self.out, self.record, self.run.wandb_project)
 
     def checkpoint(self, state, name: str = "last.msgpack") -> None:
         save_checkpoint(self.out / "checkpoints" / name, state, self.loop)
@@ -540,21 +551,32 @@ class _RunHost:
             raise TrainingDiverged(f"{self.out}: training diverged, non-finite {', '.join(bad)} "
                                    f"at step {done}; {kept}. Lower the learning rates or check "
                                    "the scale of the dataset's rewards")
-        if self.writer is not None:
-            for k, v in metrics.items():
-                self.writer.add_scalar(f"train/{k}", v, done)
+        self.scalars({f"train/{k}": v for k, v in metrics.items()}, done)
 
     def evaluate(self, state, policy, env, task, done: int) -> None:
         self.last_eval = evaluate(env, policy, self.run.eval_episodes, self.run.seed + done,
                                   task.max_steps, task.reference)
         self.eval_log.write(dict(self.last_eval, step=done))
-        if self.writer is not None:
-            for k in ("mean_return", "worst_0.1_return", "violation_ratio"):
-                self.writer.add_scalar(f"eval/{k}", self.last_eval[k], done)
+        self.scalars({f"eval/{k}": self.last_eval[k]
+                      for k in ("mean_return", "worst_0.1_return", "violation_ratio")}, done)
         score = self.last_eval["worst_0.1_return"]
         if self.loop["best_score"] is None or score > self.loop["best_score"]:
             self.loop.update(best_step=done, best_score=score)
             self.checkpoint(state, "best.msgpack")
+
+    def scalars(self, values: dict, step: int) -> None:
+        """TensorBoard's scalars, mirrored to W&B with --wandb."""
+        if self.writer is not None:
+            for k, v in values.items():
+                self.writer.add_scalar(k, v, step)
+        if self.mirror is not None:
+            self.mirror.log(values, step)
+
+    def end_mirror(self, summary: dict | None = None) -> None:
+        """End the W&B run: with the summary, or (None) as failed."""
+        if self.mirror is not None:
+            self.mirror.finish(summary)
+            self.mirror = None
 
     def close(self) -> None:
         for handle in (self.progress_log, self.eval_log, self.writer):
@@ -578,6 +600,7 @@ class _RunHost:
         if "vmapped_with_seeds" in self.record:
             summary["vmapped_with_seeds"] = self.record["vmapped_with_seeds"]
         write_json_atomic(self.out / "summary.json", summary)
+        self.end_mirror(summary)
         return summary
 
 
@@ -622,6 +645,10 @@ def train_seeds(algo: Algorithm, config, runs: list[RunArgs], dataset: Transitio
         raise ValueError(f"seeds trained together must differ, got {seeds}")
     config.validate()
     run = runs[0]
+    if run.wandb:  # before any directory is made
+        from mqncqr.wandb_sink import require
+
+        require()
     devices = run.batch_devices
     if devices == "auto":
         devices = auto_batch_devices(algo, config, dataset.obs_dim, dataset.act_dim)
@@ -723,6 +750,10 @@ def _train_locked(algo: Algorithm, config, runs: list[RunArgs], dataset: Transit
                         post["mean"] = f"{np.mean([e['mean_return'] for e in evals]):.2f}"
                         post["worst0.1"] = f"{np.mean([e['worst_0.1_return'] for e in evals]):.2f}"
                     bar.set_postfix(post)
+    except BaseException:
+        for host in hosts:
+            host.end_mirror()  # the W&B run ends as failed; the directory's files stay
+        raise
     finally:
         for handle in [*hosts, bar]:
             if handle is not None:
