@@ -4,6 +4,8 @@ validation)."""
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 
 import jax
@@ -19,6 +21,8 @@ from mqncqr.data.dataset import Batch
 from mqncqr.losses import vae_loss
 from mqncqr.networks import (
     VAE,
+    Critic,
+    ORAACCritic,
     PerturbationActor,
     ScalarQ,
     TanhGaussianActor,
@@ -133,14 +137,14 @@ def _changed(a, b) -> bool:
 
 
 def test_oraac_moves_actor_and_targets_every_second_update(monkeypatch):
-    schemes = []  # the actor's risk estimate: ORAAC's plain Monte Carlo average
+    draws = []  # the actor's fractions: ORAAC's plain Monte Carlo average, one set per update
 
     def recording(*args):
-        schemes.append(args[-1])
-        return oraac_risk(*args)
+        draws.append((args[3], args[-1]))  # (rows drawn, scheme)
+        return oraac_fractions(*args)
 
-    oraac_risk = oraac.estimate_risk
-    monkeypatch.setattr(oraac, "estimate_risk", recording)
+    oraac_fractions = oraac.risk_fractions
+    monkeypatch.setattr(oraac, "risk_fractions", recording)
     config = oraac.ORAACConfig(**TINY_ORAAC)
     state = oraac.init(config, OBS_DIM, ACT_DIM, jax.random.PRNGKey(0))
     step = jax.jit(lambda s, b, k: oraac.update(config, s, b, k))
@@ -156,7 +160,7 @@ def test_oraac_moves_actor_and_targets_every_second_update(monkeypatch):
         assert float(metrics["crossing_ratio"]) >= 0
         state = new
     assert step._cache_size() == 1
-    assert set(schemes) == {"iid"}
+    assert set(draws) == {(1, "iid")}
 
 
 def test_oraac_targets_start_as_copies_and_evaluation_is_in_the_box():
@@ -167,6 +171,190 @@ def test_oraac_targets_start_as_copies_and_evaluation_is_in_the_box():
         assert not _changed(a, b)
     action = np.asarray(oraac.act(config, state, jnp.ones((7, OBS_DIM))))
     assert action.shape == (7, ACT_DIM) and (np.abs(action) <= 1).all()
+
+
+# ---------------------------------------------------------------- O-RAAC: its own critic
+
+def _oraac_critic_numpy(params, obs, act, tau):
+    """O-RAAC's DeterministicNN_IQN written out in float64: ReLU state and action layers,
+    psi = ReLU(W [s', a']), phi = ReLU(W cos(pi i tau)) for i = 0..C-1, the product through
+    the f layers, a linear head. obs [B, S], act [B, A], tau [B, N] -> [B, N]."""
+    p = jax.tree.map(lambda x: np.asarray(x, np.float64), params)["params"]
+
+    def dense(name, x, relu=True):
+        y = x @ p[name]["kernel"] + p[name]["bias"]
+        return np.maximum(y, 0.0) if relu else y
+
+    def chain(prefix, x):
+        i = 0
+        while f"{prefix}{i}" in p:
+            x, i = dense(f"{prefix}{i}", x), i + 1
+        return x
+
+    s, a = chain("state_", obs.astype(np.float64)), chain("action_", act.astype(np.float64))
+    psi = dense("state_action", np.concatenate([s, a], -1))  # [B, D]
+    i = np.arange(p["tau"]["kernel"].shape[0])  # i = 0..C-1
+    phi = dense("tau", np.cos(np.pi * i * tau.astype(np.float64)[..., None]))  # [B, N, D]
+    return dense("head", chain("f_", psi[:, None, :] * phi), relu=False)[..., 0]
+
+
+@functools.cache
+def _oraac_critic(f_hidden, width):
+    net = ORAACCritic((width,), (width,), 16, 16, f_hidden)
+    return net, jax.jit(net.apply)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 10**6), f_hidden=st.sampled_from([(), (32,), (8, 4)]),
+       width=st.sampled_from([16, 128]))
+def test_oraac_critic_matches_a_numpy_forward_pass(seed, f_hidden, width):
+    net, apply = _oraac_critic(f_hidden, width)
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(BATCH, OBS_DIM)).astype(np.float32)
+    act = rng.uniform(-1, 1, (BATCH, ACT_DIM)).astype(np.float32)
+    tau = rng.uniform(0, 1, (BATCH, 5)).astype(np.float32)
+    params = net.init(jax.random.PRNGKey(seed), obs, act, tau)
+    # a head of O(1) instead of U(+-3e-4), so that the check sees every layer's contribution
+    params = jax.tree_util.tree_map_with_path(
+        lambda path, x: x * 3e3 if path[-2].key == "head" else x, params)
+    got = np.asarray(apply(params, obs, act, tau), np.float64)
+    want = _oraac_critic_numpy(params, obs, act, tau)
+    assert got.shape == (BATCH, 5) and np.abs(want).max() > 1e-2
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5 * np.abs(want).max())
+
+
+def test_oraac_critic_initialisation_is_oraacs():
+    """Hidden kernels N(0, 0.1), biases U(+-1/sqrt(fan_in)), head kernel U(+-3e-4), head
+    bias 0; the state and action layers, the 16 + 16 embedding and the layer of 32."""
+    config = oraac.ORAACConfig()
+    state = oraac.init(config, 11, 3, jax.random.PRNGKey(0))
+    p = jax.tree.map(lambda x: np.asarray(x[0]), state.critic_params)["params"]
+    shapes = {name: p[name]["kernel"].shape for name in p}
+    assert shapes == {"state_0": (11, 256), "action_0": (3, 256), "state_action": (512, 16),
+                      "tau": (16, 16), "f_0": (16, 32), "head": (32, 1)}
+    for name in ("state_0", "state_action", "f_0"):
+        assert np.std(p[name]["kernel"]) == pytest.approx(0.1, rel=0.1)
+        bound = 1 / math.sqrt(p[name]["kernel"].shape[0])
+        assert np.abs(p[name]["bias"]).max() <= bound
+        assert np.abs(p[name]["bias"]).max() > 0.5 * bound
+    assert 0 < np.abs(p["head"]["kernel"]).max() <= 3e-4
+    assert (p["head"]["bias"] == 0).all()
+    shared = dataclasses.replace(config, critic_body="shared").critic_net
+    assert isinstance(shared, Critic) and shared.kind == "iqn" and shared.embed_dim == 64
+
+
+def test_oraac_actor_fractions_are_shared_across_the_batch_by_default():
+    config = oraac.ORAACConfig(**TINY_ORAAC)
+    risk = oraac.RiskMeasure.parse("cvar:0.1")
+    for mode in ("shared", "per-sample"):
+        conf = dataclasses.replace(config, actor_fractions=mode)
+        fractions, weights = oraac.actor_fractions(conf, conf.critic_net, risk,
+                                                   jax.random.PRNGKey(4), 16)
+        tau, w = np.asarray(fractions.tau), np.asarray(weights)
+        assert tau.shape == w.shape == (16, 8)
+        assert (0 < tau).all() and (tau < 0.1).all()  # U(0, eta) for CVaR_0.1
+        np.testing.assert_allclose(w, 1 / 8, rtol=1e-6)  # ORAAC's mean of the K draws
+        assert (tau == tau[:1]).all() == (mode == "shared")
+    assert config.actor_fractions == "shared"
+
+
+def _oraac_vae_stop_reference(losses, start, every, window, tolerance, patience):
+    """O-RAAC's `ORAAC.train` VAE bookkeeping as its code writes it (a list of the recorded
+    losses, a counter, a flag), in float32 as its losses are: -> for each update, whether it
+    steps the VAE."""
+    vector, counter, training, steps = [], 0, True, []
+    for t, loss in enumerate(np.asarray(losses, np.float32)):
+        steps.append(training)
+        if not training:
+            continue
+        if t > start and t % every == 0:
+            vector.append(loss)
+            if len(vector) > window:
+                last = vector[-window:]
+                counter = counter + 1 if np.abs(max(last) - min(last)) <= np.float32(
+                    tolerance) else 0
+        if counter >= patience:
+            training, vector = False, []
+    return steps
+
+
+@functools.cache
+def _vae_plateau_scan(config):
+    def body(carry, xs):
+        loss, step = xs
+        stepped = ~carry[3]  # the VAE steps on this update unless frozen before it
+        return oraac.vae_plateau(config, *carry, loss, step), stepped
+
+    def run(losses):
+        init = (jnp.zeros(config.vae_stop_window), jnp.asarray(0, jnp.int32),
+                jnp.asarray(0, jnp.int32), jnp.asarray(False))
+        return jax.lax.scan(body, init, (losses, jnp.arange(losses.shape[0])))[1]
+    return jax.jit(run)
+
+
+@settings(max_examples=40, deadline=None)
+@given(losses=st.lists(st.sampled_from([1.0, 1.01, 1.02, 1.04, 1.3]), min_size=1,
+                       max_size=120),
+       plateau_run=st.integers(0, 80), start=st.integers(0, 6), every=st.integers(1, 3),
+       window=st.integers(1, 5), tolerance=st.sampled_from([0.0, 0.02, 0.03, 0.5]),
+       patience=st.integers(1, 4))
+def test_vae_plateau_rule_matches_oraacs_code(losses, plateau_run, start, every, window,
+                                             tolerance, patience):
+    losses = losses + [losses[-1]] * plateau_run  # a flat stretch, where the rule may fire
+    config = oraac.ORAACConfig(vae_stop_start=start, vae_stop_every=every,
+                               vae_stop_window=window, vae_stop_tolerance=tolerance,
+                               vae_stop_patience=patience)
+    got = np.asarray(_vae_plateau_scan(config)(jnp.asarray(losses, jnp.float32)))
+    want = _oraac_vae_stop_reference(losses, start, every, window, tolerance, patience)
+    assert got.tolist() == want
+
+
+def test_vae_plateau_at_oraacs_constants_fires_after_60_records():
+    """Update 10,100 makes the first record, update 15,100 the 51st (the first check) and
+    update 16,000 the 60th, the tenth flat check in a row: the VAE's last step."""
+    config = oraac.ORAACConfig()
+    stepped = np.asarray(_vae_plateau_scan(config)(jnp.ones(17_000)))
+    assert stepped[:16_001].all() and not stepped[16_001:].any()
+    assert _oraac_vae_stop_reference(np.ones(17_000), 10_000, 100, 50, 0.03, 10) == \
+        stepped.tolist()
+
+
+def test_oraac_update_freezes_the_vae_once_the_rule_fires():
+    config = oraac.ORAACConfig(**TINY_ORAAC, vae_stop_start=0, vae_stop_every=1,
+                               vae_stop_window=1, vae_stop_tolerance=1e9, vae_stop_patience=1)
+    state = oraac.init(config, OBS_DIM, ACT_DIM, jax.random.PRNGKey(0))
+    step = jax.jit(lambda s, b, k: oraac.update(config, s, b, k))
+    frozen = []
+    for i in range(5):  # records at updates 1 and 2; the second, the first check, fires
+        new, metrics = step(state, _batch(i), jax.random.PRNGKey(i))
+        vae_moved = _changed((state.vae_params, state.vae_opt), (new.vae_params, new.vae_opt))
+        assert vae_moved == (i <= 2)
+        assert _changed(state.critic_params, new.critic_params)
+        assert np.isfinite(float(metrics["vae_loss"]))
+        frozen.append(float(metrics["vae_frozen"]))
+        state = new
+    assert frozen == [0.0, 0.0, 1.0, 1.0, 1.0]
+    never = dataclasses.replace(config, vae_stop="never")
+    moved = jax.jit(lambda s, b, k: oraac.update(never, s, b, k))(state, _batch(9),
+                                                                  jax.random.PRNGKey(9))[0]
+    assert _changed(state.vae_params, moved.vae_params)
+
+
+def test_oraac_task_presets_are_its_configs():
+    from mqncqr.algos.presets import apply_presets
+
+    base = oraac.ORAACConfig()
+    hopper = apply_presets(base, ["oraac-hopper-medium"])
+    assert (hopper.gamma, hopper.target_update_rate, hopper.hidden, hopper.perturbation,
+            hopper.risk) == (0.9, 0.05, 128, 0.25, "cvar:0.1")
+    cheetah = apply_presets(base, ["oraac-halfcheetah-medium"])
+    assert (cheetah.perturbation, cheetah.risk, cheetah.gamma) == (0.5, "wang:-0.75", 0.99)
+    assert apply_presets(base, ["oraac-halfcheetah-expert"]).perturbation == 0.25
+    for env in ("halfcheetah", "hopper", "walker2d"):
+        for level in ("medium", "expert"):
+            apply_presets(base, [f"oraac-{env}-{level}"]).validate()
+    with pytest.raises(ValueError, match="does not have"):
+        apply_presets(cql.CQLConfig(), ["oraac-hopper-medium"])
 
 
 # ---------------------------------------------------------------- CQL
@@ -368,11 +556,12 @@ def test_bc_loss_is_the_negative_mean_log_likelihood():
 @pytest.mark.parametrize("algo,field,value", [
     ("cql", "q_layers", 0), ("cql", "critic_lr", 0.0), ("cql", "gamma", 1.5),
     ("oraac", "perturbation", -0.1), ("oraac", "risk", "cvar:2"), ("oraac", "policy_every", 0),
-    ("oraac", "vae_hidden", ()), ("bc", "actor_lr", -1.0), ("bc", "action_eps", 0.0),
+    ("oraac", "vae_hidden", ()), ("oraac", "critic_body", "mqn"),
+    ("oraac", "actor_fractions", "each"), ("oraac", "vae_stop", "early"),
+    ("oraac", "vae_stop_window", 0), ("oraac", "vae_stop_tolerance", -0.1),
+    ("oraac", "f_hidden", (0,)), ("bc", "actor_lr", -1.0), ("bc", "action_eps", 0.0),
 ])
 def test_baseline_config_validation_names_the_field(algo, field, value):
-    import dataclasses
-
     config = dataclasses.replace(get_algorithm(algo).default_config(), **{field: value})
     with pytest.raises(ValueError, match=field if field != "risk" else "eta|cvar"):
         config.validate()

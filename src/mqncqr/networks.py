@@ -1074,3 +1074,63 @@ class PerturbationActor(nn.Module):
             h = nn.relu(nn.Dense(width)(h))
         shift = self.scale * jnp.tanh(nn.Dense(self.act_dim)(h))  # [..., A], |shift| <= scale
         return jnp.clip(base_action + shift, -1.0, 1.0)
+
+
+def _symmetric_uniform(bound: float):
+    """U(-bound, bound) initializer."""
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+    return init
+
+
+class ORAACCritic(nn.Module):
+    """O-RAAC's own IQN critic (`DeterministicNN_IQN` in nuria95/O-RAAC,
+    `oraaclib/util/neural_networks/neural_networks.py`, built by `experiments/oraac.py` from
+    `json_params/ORAAC/*.json`): Z(s, a, tau) -> [..., N]; may cross.
+
+    Read from that source:
+
+    * state and action each through their own ReLU layers (`HIDDEN_UNITS_STATE`,
+      `HIDDEN_UNITS_ACTION`: [256] in the halfcheetah and walker2d configs, [128] in the
+      hopper ones), then psi = ReLU(Linear([s', a'])) of width `EMBEDDING_DIM` = 16;
+    * phi(tau) = ReLU(Linear(cos(pi i tau), i = 0..15)): `TAU_EMBEDDING_DIM` = 16 cosines
+      from `np.arange`, so i = 0 is a constant feature; ReLU, not the trunk's sigmoid, and no
+      LayerNorm anywhere;
+    * psi * phi through the extra ReLU layers `HIDDEN_UNITS_F` = [32], then a linear head;
+    * initialisation (`parse_layers(..., normalized=True)` in `.../utilities.py`): every hidden
+      kernel N(0, 0.1), biases PyTorch's default U(+-1/sqrt(fan_in)); the head's kernel
+      U(+-3e-4), its bias 0.
+
+    Layers are named `state_i`, `action_i`, `state_action`, `tau`, `f_i`, `head`.
+    """
+
+    state_hidden: tuple[int, ...] = (256,)
+    action_hidden: tuple[int, ...] = (256,)
+    embed_dim: int = 16
+    cosine_features: int = 16
+    f_hidden: tuple[int, ...] = (32,)
+
+    def _layer(self, x, features: int, name: str):
+        fan_in = x.shape[-1]
+        return nn.relu(nn.Dense(features, kernel_init=nn.initializers.normal(0.1),
+                                bias_init=_symmetric_uniform(1.0 / math.sqrt(fan_in)),
+                                name=name)(x))
+
+    @nn.compact
+    def __call__(self, obs, act, tau):  # obs [..., S], act [..., A], tau [..., N] -> [..., N]
+        s, a = obs, act
+        for i, width in enumerate(self.state_hidden):
+            s = self._layer(s, width, f"state_{i}")
+        for i, width in enumerate(self.action_hidden):
+            a = self._layer(a, width, f"action_{i}")
+        psi = self._layer(jnp.concatenate([s, a], axis=-1), self.embed_dim, "state_action")
+        # cos(pi i tau) for i = 0..C-1: the constant i = 0, then the project's cosines
+        cos = jnp.concatenate([jnp.ones(tau.shape + (1,), tau.dtype),
+                               cosine_embedding(tau, self.cosine_features - 1)], axis=-1)
+        phi = self._layer(cos, self.embed_dim, "tau")  # [..., N, D]
+        h = psi[..., None, :] * phi  # [..., N, D]
+        for i, width in enumerate(self.f_hidden):
+            h = self._layer(h, width, f"f_{i}")
+        head = nn.Dense(1, kernel_init=_symmetric_uniform(3e-4),
+                        bias_init=nn.initializers.zeros, name="head")
+        return head(h)[..., 0]

@@ -75,8 +75,22 @@ MUJOCO_CPU = dict(hidden=64, actor_hidden=256, n_quantiles=8, n_target_quantiles
                   lagrange_threshold=-1.0, vae_hidden=(256, 256), perturb_hidden=(64, 64))
 # the released code's CQL (`sac/cql.py` there; docs/algorithm.md#baselines)
 CQL_RELEASED = dict(q_layers=2, actor_first=True, target_entropy=-3.0, alpha_lr=3e-5)
+# O-RAAC's per-task settings (`oraac` baseline), its json_params/ORAAC/Params_{cheetah,hopper,
+# walker}_{medium,expert}.json: the risk (cheetah: RISK_DISTORTION "wang", whose
+# Wang_distortion() takes its default eta -0.75, alpha_cvar unused; else CVaR_0.1), lambda,
+# gamma, TARGET_UPDATE_TAU and the state and action layers' width; the rest is ORAACConfig's
+ORAAC_TASKS = {
+    f"oraac-{env}-{level}": dict(risk=risk, perturbation=lamda, gamma=gamma,
+                                 target_update_rate=rate, hidden=width)
+    for env, level, risk, lamda, gamma, rate, width in (
+        ("halfcheetah", "medium", "wang:-0.75", 0.5, 0.99, 5e-3, 256),
+        ("halfcheetah", "expert", "wang:-0.75", 0.25, 0.99, 5e-3, 256),
+        ("hopper", "medium", "cvar:0.1", 0.25, 0.9, 0.05, 128),
+        ("hopper", "expert", "cvar:0.1", 0.25, 0.9, 0.05, 128),
+        ("walker2d", "medium", "cvar:0.1", 0.25, 0.99, 5e-3, 256),
+        ("walker2d", "expert", "cvar:0.1", 0.25, 0.99, 5e-3, 256))}
 PRESETS = {"released": RELEASED, "released-code": RELEASED_CODE, "cql-released": CQL_RELEASED,
-           **_task_presets(), "mujoco-cpu": MUJOCO_CPU}
+           **_task_presets(), **ORAAC_TASKS, "mujoco-cpu": MUJOCO_CPU}
 # presets applied to the fields a config has (a protocol for every algorithm), not refused
 SHARED = {"mujoco-cpu"}
 # run settings (RunArgs fields) a preset sets besides the config's: the length of the run
