@@ -123,6 +123,12 @@ class MQNCQRConfig:
     shifts every quantile of an action by the same amount and leaves the gaps, the shape of
     the distribution, to quantile regression (the shift c of the paper's eq. 32;
     docs/stochastic_mujoco.md)."""
+    penalty_fraction_per_state: bool = False
+    """IQN: draw the penalty's fraction as CODAC does (`distributional/codac.py` of
+    JasonMa2016/CODAC): one index per update into the prediction's sorted sets, each state
+    reading its own set's fraction there, tau_c(s) = tau_hat(s)[index]; off (default): one
+    tau_c ~ U(0, 1) shared by the batch. (An MQN under `count` reads each state's set at one
+    index either way; under `width` it is refused.)"""
     min_z_weight: float = 10.0
     """Weight w (alpha of eq. 15) of the conservative penalty."""
     lagrange_threshold: float = 10.0
@@ -300,15 +306,26 @@ def init(config: MQNCQRConfig, obs_dim: int, act_dim: int, key) -> TrainState:
 
 
 def penalty_fraction(config: MQNCQRConfig, key, pred: Fractions, lead: tuple) -> tuple:
-    """The single fraction tau_c at which the penalty reads Z (one per update).
+    """The fraction tau_c at which the penalty reads Z (drawn once per update).
 
     Returns (fractions to evaluate, index to read or None). Under `count` it is a random index
-    into the prediction's sorted set (released code); otherwise tau_c ~ U(0, 1), read alone
-    (IQN) or through the grid between the anchor and tau_c (MQN `width`).
+    into the prediction's sorted set (released code); an IQN with
+    `penalty_fraction_per_state` reads each state's own prediction fraction at one random
+    index, tau [B, 1.., 1] (CODAC's); otherwise tau_c ~ U(0, 1), read alone (IQN) or through
+    the grid between the anchor and tau_c (MQN `width`), shared by every state.
     """
     if config.critic == "mqn" and config.gap_weight == "count":
         index = jax.random.randint(key, (), 0, pred.tau.shape[-1])
         return Fractions(pred.tau[:, None, :], pred.widths[:, None, :], True), index  # [B,1,N]
+    if config.penalty_fraction_per_state:
+        if config.critic != "iqn":
+            raise FieldError("penalty_fraction_per_state", True, "needs critic='iqn' (an MQN "
+                             "under `count` reads each state's set at one index already; "
+                             "under `width` at one tau_c for the batch)")
+        index = jax.random.randint(key, (), 0, pred.tau.shape[-1])
+        tau = jax.lax.dynamic_index_in_dim(pred.tau, index, axis=-1)  # [B, 1]
+        tau = tau.reshape(tau.shape[:1] + (1,) * len(lead))  # [B, 1.., 1]: a state's own
+        return Fractions(tau, jnp.ones_like(tau), full=False), 0
     tau_c = jax.random.uniform(key, (), minval=1e-3, maxval=1 - 1e-3)
     tau = jnp.full((1,) * len(lead) + (1,), tau_c)  # shared by every input: embedded once
     return Fractions(tau, jnp.ones_like(tau), full=False), 0
