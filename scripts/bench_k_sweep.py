@@ -29,9 +29,10 @@ from mqncqr.io import write_json_atomic
 
 def tune_malloc() -> dict:
     """glibc only: serve requests up to 32 MB (the most it allows) from the heap and never
-    trim it, so that freed buffers stay mapped between calls. An experiment (see
-    scripts/malloc_ab.py and docs/performance.md#fixed-costs-of-a-call): it made the page
-    faults per call deterministic but not the updates faster, so the library does not do it."""
+    trim it, so that freed buffers stay mapped between calls. An experiment
+    (docs/results/ab_malloc_mqn_cqr_paper.json, docs/performance.md#fixed-costs-of-a-call):
+    it made the page faults per call deterministic but not the updates faster, so the library
+    does not do it."""
     if not sys.platform.startswith("linux"):
         return {}
     libc = ctypes.CDLL("libc.so.6")

@@ -2,8 +2,8 @@
 
 Given a checkout of github.com/Baichenjia/MQN-offline and PyTorch, this builds the release's
 agent (`distributional.wcql.WCQL`, its `QuantileDueling` critics and SAC's `GaussianPolicy`)
-from the release's own code, writes fixed weights into it (`release_weights`: a NumPy seed
-per parameter), feeds it fixed inputs and, in place of every random draw of
+from the release's own code, writes fixed weights into it (`tests/released_weights.py`: a
+NumPy seed per parameter), feeds it fixed inputs and, in place of every random draw of
 `WCQL.update_parameters`, fixed numbers (`release_draws`), runs ONE update and writes what
 goes in and what comes out to a small `.npz`:
 
@@ -50,79 +50,26 @@ import contextlib
 import io
 import sys
 import types
-import zlib
 from pathlib import Path
 
 import numpy as np
 
-# hopper sizes, the release's widths: obs 11, act 3, batch B 64, N = N' = 32 fractions,
-# hidden 256 (the release's baseline net is 256 wide whatever the hidden size), embedding 64,
-# M 10 actions per source for the penalty
-SIZES = dict(obs=11, act=3, batch=64, n=32, hidden=256, embed=64, m=10)
+# the fixture's weights, shared with the test that reads it (NumPy only)
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from released_weights import (  # noqa: E402
+    SIZES,
+    codac_layout,
+    release_layout,
+    release_weights,
+    weight_checksums,
+)
+
 # the hopper-medium row of the per-task presets with CVaR_0.1 (WCQL's constructor arguments)
 SETTINGS = dict(min_z_weight=10.0, lagrange_thresh=10.0, actor_lr=3e-5, risk_type="cvar",
                 risk_param=0.1, use_automatic_entropy_tuning=True)
-CRITICS = ("zf1", "zf2", "target_zf1", "target_zf2")
-POLICIES = ("policy", "target_policy")
-LAYER_NORMS = ("base_fc.1", "tau_fc.1", "merge_fc.1", "baseline_net.1")
 # seeds 0-4 give kink margins of 2.7e-7, 3.1e-6, 5.4e-6, 3.5e-6, 9.9e-7 (`kink_margin`)
 SEED = 2
 DEFAULT_OUT = Path(__file__).resolve().parent.parent / "tests" / "fixtures" / "released_update.npz"
-
-
-def release_layout(sizes: dict = SIZES) -> dict:
-    """The release's parameters: network -> [(torch name, torch shape)], Linear weights as
-    [out, in]. The script checks it against the release's modules."""
-    s, a, h, e = sizes["obs"], sizes["act"], sizes["hidden"], sizes["embed"]
-    critic = [("base_fc.0.weight", (h, s + a)), ("base_fc.0.bias", (h,)),
-              ("base_fc.1.weight", (h,)), ("base_fc.1.bias", (h,)),
-              ("tau_fc.0.weight", (h, e)), ("tau_fc.0.bias", (h,)),
-              ("tau_fc.1.weight", (h,)), ("tau_fc.1.bias", (h,)),
-              ("merge_fc.0.weight", (h, h)), ("merge_fc.0.bias", (h,)),
-              ("merge_fc.1.weight", (h,)), ("merge_fc.1.bias", (h,)),
-              ("last_fc.0.weight", (1, h)), ("last_fc.0.bias", (1,)),
-              ("baseline_net.0.weight", (256, s + a)), ("baseline_net.0.bias", (256,)),
-              ("baseline_net.1.weight", (256,)), ("baseline_net.1.bias", (256,)),
-              ("baseline_net.3.weight", (1, 256)), ("baseline_net.3.bias", (1,))]
-    policy = [("linear1.weight", (h, s)), ("linear1.bias", (h,)),
-              ("linear2.weight", (h, h)), ("linear2.bias", (h,)),
-              ("mean_linear.weight", (a, h)), ("mean_linear.bias", (a,)),
-              ("log_std_linear.weight", (a, h)), ("log_std_linear.bias", (a,))]
-    return {**{net: critic for net in CRITICS}, **{net: policy for net in POLICIES}}
-
-
-def codac_layout(sizes: dict = SIZES) -> dict:
-    """CODAC's IQN critic (`distributional.networks.QuantileMlp` of JasonMa2016/CODAC), the
-    same trunk as the release's critic with a plain output layer."""
-    trunk = [(name, shape) for name, shape in release_layout(sizes)["zf1"]
-             if name.split(".")[0] in ("base_fc", "tau_fc", "merge_fc")]
-    return {"codac": trunk + [("last_fc.weight", (1, sizes["hidden"])), ("last_fc.bias", (1,))]}
-
-
-def release_weights(seed: int = 0, sizes: dict = SIZES, layout: dict | None = None) -> dict:
-    """Fixed float32 weights: network -> {torch name: array of its torch shape}, for the
-    networks of `layout` (`release_layout` by default).
-
-    Each parameter has its own generator, seeded by (seed, crc32 of "network.name"), so the
-    values do not depend on the order they are made in. Linear weights and biases ~
-    U(-1/sqrt(fan_in), 1/sqrt(fan_in)) (PyTorch's default scale); LayerNorm scales 1 + 0.2 N(0,1)
-    and shifts 0.2 N(0,1), so that both are exercised. Every network, target ones included,
-    gets weights of its own.
-    """
-    weights = {}
-    for net, params in (release_layout(sizes) if layout is None else layout).items():
-        shapes = dict(params)
-        weights[net] = {}
-        for name, shape in params:
-            rng = np.random.default_rng([seed, zlib.crc32(f"{net}.{name}".encode())])
-            module, kind = name.rsplit(".", 1)
-            if module in LAYER_NORMS:
-                value = (1.0 if kind == "weight" else 0.0) + 0.2 * rng.standard_normal(shape)
-            else:
-                bound = 1.0 / np.sqrt(shapes[f"{module}.weight"][1])
-                value = rng.uniform(-bound, bound, shape)
-            weights[net][name] = value.astype(np.float32)
-    return weights
 
 
 def release_draws(seed: int = 0, sizes: dict = SIZES) -> dict:
@@ -492,11 +439,8 @@ def main(argv=None) -> int:
     except (Refused, RuntimeError) as err:
         print(f"released_crosscheck: {err}", file=sys.stderr)
         return 2
-    checksums = {f"checksum/{net}": np.asarray([sum(float(np.sum(v, dtype=np.float64))
-                                                    for v in values.values()),
-                                                sum(float(np.sum(np.square(v, dtype=np.float64)))
-                                                    for v in values.values())])
-                 for net, values in weights.items()}
+    checksums = {f"checksum/{net}": np.asarray(sums)
+                 for net, sums in weight_checksums(weights).items()}
     meta = {"meta/seed": np.asarray(args.seed), "meta/torch": np.asarray(torch.__version__),
             **{f"meta/{k}": np.asarray(v) for k, v in SIZES.items()}}
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -3,7 +3,7 @@
 `scripts/profile_update.py` compiles each pass on its own; inside the fused update XLA runs
 independent passes side by side on the cores, so the parts do not add up to the whole. This
 script traces the very program `mqncqr bench` times (K updates in one `lax.scan`) with
-`jax.profiler` and reads the trace back (`jax.profiler.ProfileData`):
+`jax.profiler` and reads the trace back (`jax.profiler.ProfileData`, `mqncqr.trace_reading`):
 
 * the time of every executed XLA op, summed per pass of the update (the named scopes
   `td_target`, `prediction`, `penalty`, `actor_risk`, `diagnostics` in `mqn_cqr.update`;
@@ -31,7 +31,6 @@ import argparse
 import collections
 import dataclasses
 import glob
-import math
 import re
 import tempfile
 import time
@@ -41,6 +40,14 @@ from bench_ab import constants, parse_patches
 
 from mqncqr import bench
 from mqncqr.io import write_json_atomic
+from mqncqr.trace_reading import (
+    NOT_WORK,
+    concurrency,
+    dot_flops,
+    f32_shapes,
+    instructions,
+    pass_of,
+)
 from mqncqr.train import (
     batch_mesh,
     compiler_options,
@@ -48,62 +55,6 @@ from mqncqr.train import (
     replicated,
     request_cpu_devices,
 )
-
-PASSES = ("td_target", "prediction", "penalty", "actor_risk", "diagnostics")
-
-
-def _instructions(hlo: str) -> dict:
-    """op name -> (its HLO line, the body of the computation it calls or '')."""
-    bodies = {m.group(1): m.group(2) for m in
-              re.finditer(r"^%([\w.\-]+) [^\n]*\{\n(.*?)^\}", hlo, re.M | re.S)}
-    out = {}
-    for m in re.finditer(r"^\s*(?:ROOT )?%([\w.\-]+) = .*$", hlo, re.M):
-        calls = re.search(r"calls=%([\w.\-]+)", m.group(0))
-        out[m.group(1)] = (m.group(0), bodies.get(calls.group(1), "") if calls else "")
-    return out
-
-
-def _shapes(hlo: str) -> dict:
-    return {m.group(1): [int(d) for d in m.group(2).split(",") if d] for m in
-            re.finditer(r"^\s*(?:ROOT )?%([\w.\-]+) = f32\[([\d,]*)\]", hlo, re.M)}
-
-
-def _dot_flops(text: str, shapes: dict) -> float:
-    """2 x output size x contracted size of every f32 dot in `text`."""
-    flops = 0.0
-    for line in text.splitlines():
-        m = re.search(r"= f32\[([\d,]*)\]\S* dot\(%([\w.\-]+)", line)
-        contracting = re.search(r"lhs_contracting_dims=\{([\d,]*)\}", line)
-        if not m or not contracting:
-            continue
-        lhs = shapes.get(m.group(2), [])
-        k = math.prod(lhs[int(d)] for d in contracting.group(1).split(",") if d and lhs)
-        flops += 2 * math.prod(int(d) for d in m.group(1).split(",") if d) * k
-    return flops
-
-
-def _pass_of(op_name: str) -> tuple[str, str]:
-    scope = next((p for p in PASSES if re.search(rf"\b{p}\b", op_name)), "other")
-    return scope, "backward" if "transpose(" in op_name else "forward"
-
-
-def concurrency(spans: list[tuple[int, int]]) -> dict:
-    """Of the time between the first op's start and the last op's end, the fraction during
-    which 0, 1, 2, ... ops were running (spans: (start_ns, end_ns) of every op, any thread)."""
-    edges = sorted([(start, 1) for start, _ in spans] + [(end, -1) for _, end in spans])
-    share, running = collections.Counter(), 0
-    for (t, step), (t_next, _) in zip(edges[:-1], edges[1:], strict=True):
-        running += step
-        if t_next > t:
-            share[running] += t_next - t
-    total = sum(share.values()) or 1
-    return {str(n): share[n] / total for n in sorted(share)}
-
-
-# events that span other ops or a wait rather than work of their own: a split program's loops
-# run their bodies inside the loop's event, and its collectives wait for the other devices
-NOT_WORK = re.compile(r"^(while|conditional|call)\.|^(Rendezvous|Wait)\b|^(all-reduce|"
-                      r"collective-permute|all-gather|reduce-scatter)")
 
 
 def trace(case_name: str, calls: int = 3, top: int = 25) -> dict:
@@ -144,20 +95,20 @@ def trace(case_name: str, calls: int = 3, top: int = 25) -> dict:
                             spans.append((event.start_ns, event.start_ns + event.duration_ns))
                             threads.add(line.name)
     updates = calls * case.scan_steps
-    instructions, shapes = _instructions(hlo), _shapes(hlo)
+    by_op, shapes = instructions(hlo), f32_shapes(hlo)
     groups = collections.Counter()
     ops = []
     for name, ns in per_op.most_common():
-        line, body = instructions.get(name, ("", ""))
+        line, body = by_op.get(name, ("", ""))
         op_name = re.search(r'op_name="([^"]+)"', line)
         op_name = re.sub(r"jit\([^)]*\)/", "", op_name.group(1)) if op_name else "?"
         ms = ns / updates / 1e6
-        groups["/".join(_pass_of(op_name))] += ms
+        groups["/".join(pass_of(op_name))] += ms
         # runs per update relate an op to the loops it sits in (blocks x visited fractions);
         # the time per run of a small op is inflated by the profiler's own cost per op
         ops.append({"op": name, "ms_per_update": ms, "runs_per_update": runs[name] / updates,
                     "us_per_run": ns / runs[name] / 1e3, "op_name": op_name,
-                    "fused_matmul_gflop_once": _dot_flops(body or line, shapes) / 1e9})
+                    "fused_matmul_gflop_once": dot_flops(body or line, shapes) / 1e9})
     in_flight = sum(per_op.values()) / 1e9 / wall
     return {"case": case_name, "batch_devices": case.batch_devices,
             "config": dataclasses.asdict(config), "updates": updates,

@@ -4,8 +4,8 @@ tests/fixtures/released_update.npz is one update of `distributional/wcql.py` of
 Baichenjia/MQN-offline (hopper sizes: obs 11, act 3, B 64, N 32, hidden 256; the
 hopper-medium-cvar0.1 row: min_z_weight 10, Lagrange 10, actor lr 3e-5, learned temperature),
 recorded by `scripts/released_crosscheck.py` from the release's own code with weights from a
-fixed NumPy seed (`release_weights`, regenerated here) and every random draw fixed, once in
-float32 as the release runs and once in float64; beside it, CODAC's IQN critic
+fixed NumPy seed (`tests/released_weights.py`, regenerated here) and every random draw
+fixed, once in float32 as the release runs and once in float64; beside it, CODAC's IQN critic
 (`QuantileMlp` of JasonMa2016/CODAC) at the same inputs. Here the project's `mqn_cqr.update`,
 unjitted, gets the same weights and, through `jax.random`, the same draws, and must reproduce
 every recorded quantity. No PyTorch is needed.
@@ -32,7 +32,6 @@ Tolerances (`relative_error`: the largest difference over the quantity's largest
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import pathlib
 
 import jax
@@ -40,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from released_weights import codac_layout, release_weights, weight_checksums
 
 from mqncqr.algos import mqn_cqr
 from mqncqr.algos.common import cql_penalty_actions
@@ -51,10 +51,6 @@ from mqncqr.networks import TanhGaussianActor, tanh_gaussian_sample
 
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
 FIXTURE = _ROOT / "tests" / "fixtures" / "released_update.npz"
-_spec = importlib.util.spec_from_file_location("released_crosscheck",
-                                               _ROOT / "scripts" / "released_crosscheck.py")
-crosscheck = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(crosscheck)  # NumPy only: it imports torch when run
 
 TOL64 = 2e-7
 TOL32 = 1e-5
@@ -341,8 +337,7 @@ def in_float64(fx: dict, weights: dict) -> tuple[dict, dict]:
 @pytest.fixture(scope="module")
 def weights(fx) -> dict:
     seed = int(fx["meta/seed"])
-    return {**crosscheck.release_weights(seed),
-            **crosscheck.release_weights(seed, layout=crosscheck.codac_layout())}
+    return {**release_weights(seed), **release_weights(seed, layout=codac_layout())}
 
 
 @pytest.fixture(scope="module")
@@ -363,9 +358,7 @@ def project32(fx, weights) -> dict:
 
 
 def test_the_fixture_weights_regenerate_from_the_seed(fx, weights):
-    for net, values in weights.items():
-        sums = [sum(float(np.sum(v, dtype=np.float64)) for v in values.values()),
-                sum(float(np.sum(np.square(v, dtype=np.float64))) for v in values.values())]
+    for net, sums in weight_checksums(weights).items():
         np.testing.assert_allclose(sums, fx[f"checksum/{net}"], rtol=1e-12, err_msg=net)
     # the gaps' ReLU inputs keep clear of its kink by far more than float32 rounding (else a
     # gap alive on one side and dead on the other would move its whole gradient)

@@ -659,8 +659,8 @@ def weighted_column_sum(column, params, psi, tau, weights):
     even their fraction features. The backward pass recomputes each visited fraction's
     forward: one more forward pass (4 column matmul passes per fraction instead of 3), but
     every tensor stays the size of one fraction and nothing of size N is carried. (Keeping
-    the outputs until a later backward pass never paid, scripts/penalty_store_probe.py; a
-    penalty's gap keeps them for one block at a time instead: `Critic.read_index_reduced`.)
+    the outputs until a later backward pass never paid, docs/results/penalty_store_probe.json;
+    a penalty's gap keeps them for one block at a time instead: `Critic.read_index_reduced`.)
     """
     return _column_sum_forward(column, params, psi, tau, weights)
 

@@ -24,7 +24,8 @@ class Algorithm:
     description: str = ""
     # `--batch-devices auto` on a CPU: (matmul GFLOP per update, CPU devices) steps,
     # ascending; each minibatch is split across the devices of the last step the update's
-    # size reaches (none reached, or (): 1 device); measured by scripts/batch_devices_sweep.py
+    # size reaches (none reached, or (): 1 device); measured in
+    # docs/results/batch_devices_sweep*.json
     split_batch: tuple = ()
     # on a CPU: (config, CPU devices per minibatch, () -> matmul GFLOP per update) -> XLA
     # compile options for its block of updates, where they were measured to pay (None:

@@ -1,11 +1,9 @@
-"""scripts/trace_update.py: the HLO reading behind its per-pass profile."""
+"""mqncqr.trace_reading: the HLO and trace reading behind scripts/trace_update.py's profile."""
 
 from __future__ import annotations
 
 import collections
-import importlib.util
-import pathlib
-import sys
+import re
 
 import jax
 import jax.numpy as jnp
@@ -13,23 +11,30 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from mqncqr import trace_reading
 from mqncqr.algos import mqn_cqr
-
-_PATH = pathlib.Path(__file__).resolve().parents[1] / "scripts" / "trace_update.py"
-_spec = importlib.util.spec_from_file_location("trace_update", _PATH)
-trace_update = importlib.util.module_from_spec(_spec)
-sys.path.insert(0, str(_PATH.parent))  # it imports bench_ab, as it does when run as a script
-try:
-    _spec.loader.exec_module(trace_update)
-finally:
-    sys.path.remove(str(_PATH.parent))
 
 
 @pytest.mark.parametrize("m, k, n", [(8, 16, 4), (32, 3, 64)])
 def test_dot_flops_of_a_compiled_matmul_is_two_m_k_n(m, k, n):
     x, w = jnp.ones((m, k)), jnp.ones((k, n))
     hlo = jax.jit(lambda x, w: x @ w).lower(x, w).compile().as_text()
-    assert trace_update._dot_flops(hlo, trace_update._shapes(hlo)) == 2 * m * k * n
+    assert trace_reading.dot_flops(hlo, trace_reading.f32_shapes(hlo)) == 2 * m * k * n
+
+
+def test_each_op_reads_the_computation_it_calls():
+    """An op that calls a computation (a fusion) gets its body, where its fused matmuls are:
+    over the entry computation's ops, the matmul of tanh(x @ w) * 2 counts once."""
+    m, k, n = 8, 16, 4
+    hlo = jax.jit(lambda x, w: jnp.tanh(x @ w) * 2).lower(
+        jnp.ones((m, k)), jnp.ones((k, n))).compile().as_text()
+    ops, shapes = trace_reading.instructions(hlo), trace_reading.f32_shapes(hlo)
+    assert any(body for _, body in ops.values())  # the matmul's fusion at least
+    for line, body in ops.values():
+        assert bool(body) == ("calls=" in line), line
+    entry = re.findall(r"^\s*(?:ROOT )?%([\w.\-]+) = ", hlo[hlo.index("\nENTRY"):], re.M)
+    assert sum(trace_reading.dot_flops(body or line, shapes)
+               for line, body in (ops[name] for name in entry)) == 2 * m * k * n
 
 
 @pytest.mark.parametrize("op_name, expected", [
@@ -40,7 +45,7 @@ def test_dot_flops_of_a_compiled_matmul_is_two_m_k_n(m, k, n):
     ("while/body/adam/mul", ("other", "forward")),
 ])
 def test_pass_of_reads_the_named_scope_and_the_direction(op_name, expected):
-    assert trace_update._pass_of(op_name) == expected
+    assert trace_reading.pass_of(op_name) == expected
 
 
 def test_every_pass_of_the_update_carries_its_named_scope():
@@ -53,7 +58,7 @@ def test_every_pass_of_the_update_carries_its_named_scope():
                           jnp.zeros(8))
     hlo = jax.jit(lambda s, b, k: mqn_cqr.update(config, s, b, k)).lower(
         state, batch, jax.random.PRNGKey(1)).as_text(debug_info=True)  # op names kept
-    for scope in trace_update.PASSES:
+    for scope in trace_reading.PASSES:
         assert f"{scope}/" in hlo or f"({scope})" in hlo, scope
 
 
@@ -64,7 +69,7 @@ def test_concurrency_is_the_share_of_time_with_n_ops_running(starts_and_lengths)
     first, last = min(s for s, _ in spans), max(e for _, e in spans)
     counts = collections.Counter(sum(s <= t < e for s, e in spans) for t in range(first, last))
     expected = {str(n): c / (last - first) for n, c in counts.items()}
-    got = trace_update.concurrency(spans)
+    got = trace_reading.concurrency(spans)
     assert set(got) == set(expected) and abs(sum(got.values()) - 1) < 1e-12
     for n, share in expected.items():
         assert got[n] == pytest.approx(share)
@@ -76,4 +81,4 @@ def test_concurrency_is_the_share_of_time_with_n_ops_running(starts_and_lengths)
     ("collective-permute.176", False), ("ynn_fusion.29", True), ("dot.521", True),
     ("cosine_bitcast_fusion.1", True), ("while_fusion", True)])
 def test_not_work_leaves_out_containers_and_waits(name, work):
-    assert (trace_update.NOT_WORK.search(name) is None) == work
+    assert (trace_reading.NOT_WORK.search(name) is None) == work
