@@ -8,6 +8,7 @@ import csv
 import dataclasses
 import json
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -210,3 +211,21 @@ def test_compare_passes_the_run_setting_to_every_run(tmp_path):
     planned = plan_study(study, tmp_path / "cmp")
     assert len(planned) == 4
     assert {(p.run.wandb, p.run.wandb_project) for p in planned} == {(True, "study")}
+
+
+def test_compare_restarts_a_wandb_run_stopped_before_its_first_checkpoint(tmp_path):
+    import shutil
+
+    from mqncqr.compare import plan_study, run_study, status
+    from mqncqr.study import cli_study
+
+    study = cli_study(["bc"], "two-paths", "cvar:0.1", [0], 25, None, None, (),
+                      ("run.wandb=true",))
+    run_study(study, tmp_path / "cmp", progress=False, log=lambda _: None)
+    (planned,) = plan_study(study, tmp_path / "cmp", progress=False)
+    run_dir = Path(planned.run.out)
+    assert (run_dir / "wandb").is_dir() and status(planned) == "done"
+    # what a run leaves when stopped before its first checkpoint: its logs and W&B folder
+    (run_dir / "summary.json").unlink()
+    shutil.rmtree(run_dir / "checkpoints")
+    assert status(planned) == "new" and not run_dir.exists()

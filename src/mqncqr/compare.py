@@ -36,7 +36,8 @@ from mqncqr.train import (
 METRICS = ("mean_return", "worst_0.1_return", "normalized_mean", "normalized_worst_0.1",
            "violation_ratio", "mean_velocity", "mean_abs_angle")
 # files a run writes before its first checkpoint: such a run can restart from scratch
-_EARLY_FILES = {"config.json", "progress.csv", "eval.csv", "tb", "checkpoints", LOCK_FILE}
+_EARLY_FILES = {"config.json", "progress.csv", "eval.csv", "tb", "checkpoints", "wandb",
+                LOCK_FILE}
 DIVERGED = "diverged.json"  # a run that stopped on non-finite numbers: its error, kept
 
 
