@@ -65,14 +65,12 @@ def _task_presets() -> dict:
 # The CPU-scale protocol of the stochastic-MuJoCo study (docs/stochastic_mujoco.md#protocol,
 # where its cost and its gate are measured): one cell of 3 vmapped seeds in about 45 minutes
 # on 2 cores, 25,000 updates instead of 1M. With 40x fewer updates: the targets move 4x
-# faster, so that values propagate over the horizon; the actor clones the data for its first
-# 10,000 updates, since the critic's action gradients alone took it off the data; and the
-# penalty keeps its weight fixed, since the Lagrange rule let it fade before the critic had
-# separated dataset from other actions.
+# faster, so that values propagate over the horizon, and the actor clones the data for its
+# first 10,000 updates, since the critic's action gradients alone took it off the data.
 MUJOCO_CPU = dict(hidden=64, actor_hidden=256, n_quantiles=8, n_target_quantiles=8,
                   n_risk_quantiles=8, num_penalty_actions=3, grid_size=2, batch_size=256,
                   actor_lr=1e-4, target_update_rate=0.02, bc_warmup_steps=10_000,
-                  lagrange_threshold=-1.0, vae_hidden=(256, 256), perturb_hidden=(64, 64))
+                  vae_hidden=(256, 256), perturb_hidden=(64, 64))
 # the released code's CQL (`sac/cql.py` there; docs/algorithm.md#baselines)
 CQL_RELEASED = dict(q_layers=2, actor_first=True, target_entropy=-3.0, alpha_lr=3e-5)
 # O-RAAC's per-task settings (`oraac` baseline), its json_params/ORAAC/Params_{cheetah,hopper,
