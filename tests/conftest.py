@@ -51,6 +51,10 @@ _fast_compiles = True
 
 def _set_fast_compiles(on: bool):
     global _fast_compiles
+    # neither setting is in the key of JAX's in-memory caches: what one compiled (flax's eager
+    # initialisers, say) would run under the other, so a switch drops them (disk cache: keyed)
+    if on != _fast_compiles:
+        jax.clear_caches()
     _fast_compiles = on
     try:
         jax.config.update(_FAST_COMPILES, on)

@@ -55,12 +55,18 @@ def apply_jax_settings(values: dict) -> None:
     differ (a setting this JAX does not know, or can no longer change, is left as it is)."""
     import jax
 
+    changed = False
     for name, value in values.items():
         if jax.config.values.get(name, value) != value:
             try:
                 jax.config.update(name, value)
+                changed = True
             except (AttributeError, RuntimeError, ValueError, TypeError):
                 pass
+    # a reused worker: not every setting (jax_disable_most_optimizations) is in the key of
+    # JAX's in-memory caches, so what it compiled under other settings must not run here
+    if changed:
+        jax.clear_caches()
 
 
 def _train_in_worker(trial: Trial, values: dict) -> tuple[list[str], str | None]:
