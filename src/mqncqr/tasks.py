@@ -44,10 +44,14 @@ def _two_paths(length: int) -> Task:
     # A `width` MQN is read at the resolution it was trained at (N = N' = K): at the step of
     # the risky path, reading the actor's risk with K = 16 instead of 32 moved the risky
     # path's mean from -4.7 to -5.1 and made the neutral policy choose the safe path.
+    # O-RAAC on the project's critic body (`critic_body = "shared"`): with its authors' own
+    # critic (product layer 16, head 32) its CVaR actor still took the risky path after 3000
+    # updates here (tests/test_two_paths_baselines.py).
     config = (("hidden", 64), ("actor_hidden", 64), ("n_quantiles", 32),
               ("n_target_quantiles", 32), ("n_risk_quantiles", 32), ("batch_size", 256),
               ("penalty", "none"), ("num_penalty_actions", 2), ("grid_size", 4),
-              ("min_z_weight", 1.0), ("lagrange_lr", 1e-2), ("actor_lr", 3e-4))
+              ("min_z_weight", 1.0), ("lagrange_lr", 1e-2), ("actor_lr", 3e-4),
+              ("critic_body", "shared"))
     run = (("steps", 3000), ("eval_every", 1000), ("eval_episodes", 100),
            ("final_episodes", 1000))
     return Task(name, make_dataset, lambda: two_paths.TwoPaths(length), length + 1, 10_000,
@@ -79,6 +83,8 @@ def _pointmass() -> Task:
 # * backup_entropy off: the soft bonus made lingering by the goal worth more than reaching
 #   it (the critic read Z > 0 in the corner although every reward is <= -0.1);
 # * faster critic (lr 1e-3, target rate 0.02): the tail reaches the start state in time;
+# * O-RAAC on the project's critic body (`critic_body = "shared"`), the one its PointMass
+#   results (docs/results/compare_pointmass.md) were measured with;
 # * the actor's learning rate held for 8000 updates, then cosine-decayed to 0 at the last:
 #   with it constant, evaluations still swung at 12,000 updates (seed 0 ended at worst-0.1
 #   -20.0 after -9.7 at 9000); decayed over the whole run, the policies settled early on
@@ -89,7 +95,7 @@ POINTMASS_CONFIG = (("hidden", 64), ("actor_hidden", 64), ("n_quantiles", 16),
                     ("target_update_rate", 0.02), ("actor_lr", 3e-4),
                     ("actor_lr_decay_start", 8000), ("actor_lr_decay_steps", 4000),
                     ("num_penalty_actions", 2), ("grid_size", 2), ("min_z_weight", 1.0),
-                    ("lagrange_lr", 1e-2))
+                    ("lagrange_lr", 1e-2), ("critic_body", "shared"))
 
 BUILTIN = ("pointmass", "two-paths", "two-paths-L")
 
