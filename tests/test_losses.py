@@ -18,6 +18,7 @@ from mqncqr.losses import (
     lagrange_alpha,
     lagrange_loss,
     quantile_huber_loss,
+    quantile_huber_per_row,
 )
 
 SEEDS = st.integers(0, 2**31 - 1)
@@ -58,6 +59,20 @@ def test_quantile_huber_loss_matches_double_loop(seed, kappa, spread):
     got = float(quantile_huber_loss(z, tau, y, w, kappa))
     ref = _qr_reference(z.astype(np.float64), tau, y.astype(np.float64), w, kappa)
     assert got == pytest.approx(ref, rel=1e-4, abs=1e-6)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=SEEDS, kappa=KAPPAS)
+def test_quantile_huber_per_row_is_each_rows_loss(seed, kappa):
+    """Row b's loss is the double loop on that row alone; their mean is the batch loss."""
+    z, tau, y, w = _qr_inputs(seed, 2.0)
+    rows = np.asarray(quantile_huber_per_row(z, tau, y, w, kappa))
+    for b in range(B):
+        ref = _qr_reference(z[b:b + 1].astype(np.float64), tau[b:b + 1],
+                            y[b:b + 1].astype(np.float64), w[b:b + 1], kappa)
+        assert rows[b] == pytest.approx(ref, rel=1e-4, abs=1e-6)
+    assert float(np.mean(rows)) == pytest.approx(float(quantile_huber_loss(z, tau, y, w, kappa)),
+                                                 rel=1e-6)
 
 
 def test_indicator_convention():

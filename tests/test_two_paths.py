@@ -44,6 +44,12 @@ def test_environment_returns_follow_the_closed_form(length):
         else:  # binomial: 0.1 +- 5 standard deviations
             assert abs(tail - 0.1) < 5 * np.sqrt(0.09 / 20_000)
             assert set(np.unique(returns)) == {-20.0, -3.0}
+        # discounted: the payoff, paid at step L, weighs gamma^L (true_quantile's scale)
+        discounted, *_ = run_episodes(env, lambda obs, a=action: np.full((len(obs), 1), a),
+                                      2000, 1, length + 1, gamma=0.9)
+        np.testing.assert_allclose(
+            np.unique(discounted), np.unique(true_quantile(path, [0.05, 0.5], 0.9, length)),
+            rtol=1e-6)
 
 
 def test_dataset_is_deterministic_and_covers_both_paths():

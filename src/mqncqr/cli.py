@@ -27,6 +27,7 @@ commands:
   train      train an algorithm on a dataset (no arguments: the built-in default)
   evaluate   evaluate a finished run's policy, writing RUN_DIR/evaluation.json
   export     a run's policy as a file that loads with NumPy alone (RUN_DIR/policy.npz)
+  ope        a policy's mean and CVaR estimated from the dataset alone (RUN_DIR/ope.json)
   compare    every algorithm on every seed, then one results table and figure
   plot       figures of one or several runs (learning curves, returns, quantiles)
   presets    list the named hyperparameter presets
@@ -462,6 +463,68 @@ def cmd_export(argv: list[str]) -> int:
     return 0
 
 
+def cmd_ope(argv: list[str]) -> int:
+    from mqncqr import ope
+    from mqncqr.io import write_json_atomic
+
+    parser = _Parser(prog="mqncqr ope", description="Estimate a policy's return distribution "
+                     "(mean, CVaR and the other risk measures, with an ensemble interval) "
+                     "from a dataset alone, by distributional fitted evaluation "
+                     "(docs/ope.md). Reads the policy; never writes its checkpoints.")
+    parser.add_argument("source", help="a run directory, or a policy file (`mqncqr export`)")
+    parser.add_argument("--checkpoint", default="last", choices=("last", "best"),
+                        help="a run directory's checkpoint")
+    parser.add_argument("--dataset", help="a built-in dataset or a dataset file (default: the "
+                        "run's own, as it trained on it; needed for a policy file)")
+    parser.add_argument("--dataset-size", type=int, help="rows of a built-in dataset")
+    parser.add_argument("--dataset-seed", type=_seed, default=0, help="a built-in dataset's seed")
+    parser.add_argument("--risk", nargs="+", default=list(ope.DEFAULT_RISKS),
+                        help="risk measures to report (neutral, cvar:ETA, wang:B, cpw:ETA, "
+                        "pow:ETA)")
+    parser.add_argument("--seed", type=_seed, default=0, help="the ensemble's seed")
+    parser.add_argument("--out", help="the file to write (default RUN_DIR/ope.json, or "
+                        "POLICY.ope.json beside a policy file)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    defaults = ope.OPEConfig()
+    for field in dataclasses.fields(ope.OPEConfig):  # the estimator's settings (docs/ope.md)
+        flag = "--" + field.name.replace("_", "-")
+        if field.type == "bool":
+            parser.add_argument("--no-" + flag[2:], dest=field.name, action="store_false",
+                                help=f"turn off {field.name}")
+        elif field.name == "gamma":
+            parser.add_argument(flag, type=float, help="the run's gamma (0.99 for a policy file)")
+        else:
+            kind = {"int": int, "float": float, "str": str}[field.type]
+            default = getattr(defaults, field.name)
+            parser.add_argument(flag, type=kind, default=default, help=f"default {default}")
+    args = parser.parse_args(argv)
+    policy, described, trained = ope.load_policy_source(args.source, args.checkpoint)
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(ope.OPEConfig)}
+    if values["gamma"] is None:
+        values["gamma"] = getattr(trained[1], "gamma", 0.99) if trained else 0.99
+    config = ope.OPEConfig(**values)
+    config.validate()
+    if args.dataset is None and trained is None:
+        raise CliError(f"{args.source} is a policy file: give the data with --dataset")
+    task, dataset = ope.source_dataset(trained, args.dataset, args.dataset_size,
+                                       args.dataset_seed)
+    ope.check_dimensions(described, dataset)
+    result = ope.evaluate_policy(policy, dataset, config, args.seed,
+                                 ope.initial_states(task, seed=args.seed), tuple(args.risk),
+                                 progress=not args.no_progress)
+    result = dict(policy=described, **result)
+    out = Path(args.out) if args.out else ope.default_out(args.source)
+    write_json_atomic(out, result)
+    print(f"{described['algorithm']} policy, {result['dataset']['start_states']} start states "
+          f"of {dataset.source} (gamma {config.gamma:g}, {config.ensemble} critics):")
+    for where in ("start_states", "initial_states"):
+        for risk, value in result.get(where, {}).items():
+            print(f"  {where.replace('_', ' '):14s} {risk:10s} {value['estimate']:10.3f}  "
+                  f"[{value['low']:.3f}, {value['high']:.3f}]")
+    print(f"wrote {out}")
+    return 0
+
+
 def cmd_plot(argv: list[str]) -> int:
     from mqncqr.plots import plot_runs
 
@@ -706,7 +769,7 @@ def cmd_datasets(argv: list[str]) -> int:
 COMMANDS = {"train": cmd_train, "evaluate": cmd_evaluate, "presets": cmd_presets,
             "datasets": cmd_datasets, "bench": cmd_bench, "plot": cmd_plot,
             "compare": cmd_compare, "collect": cmd_collect, "relabel": cmd_relabel,
-            "export": cmd_export}
+            "export": cmd_export, "ope": cmd_ope}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -25,12 +25,12 @@ def normalize(value: float, reference: tuple | None):
     return float(100.0 * (value - low) / (high - low))
 
 
-def run_episodes(env, policy, episodes: int, seed: int, max_steps: int):
+def run_episodes(env, policy, episodes: int, seed: int, max_steps: int, gamma: float = 1.0):
     """Run `episodes` copies of a vectorised env in lockstep with a deterministic policy.
 
-    policy: numpy obs [n, S] -> numpy action [n, A]. Returns per-episode returns, risky-step
-    counts and lengths, plus per-episode means of any numeric `info` fields listed in
-    env.info_means (e.g. velocity or |angle|).
+    policy: numpy obs [n, S] -> numpy action [n, A]. Returns per-episode returns (discounted
+    by `gamma`, 1: the plain sum), risky-step counts and lengths, plus per-episode means of
+    any numeric `info` fields listed in env.info_means (e.g. velocity or |angle|).
     """
     rng = np.random.default_rng(seed)
     obs = env.reset(episodes, rng)
@@ -39,9 +39,9 @@ def run_episodes(env, policy, episodes: int, seed: int, max_steps: int):
     risky = np.zeros(episodes)
     lengths = np.zeros(episodes)
     sums = {k: np.zeros(episodes) for k in getattr(env, "info_means", ())}
-    for _ in range(max_steps):
+    for t in range(max_steps):
         obs, reward, done, info = env.step(policy(obs))
-        returns += np.where(alive, reward, 0.0)
+        returns += np.where(alive, reward, 0.0) * gamma**t
         risky += np.where(alive, info.get("risky", np.zeros(episodes, bool)), 0)
         for k in sums:
             sums[k] += np.where(alive, info[k], 0.0)

@@ -16,18 +16,28 @@ def huber(delta, kappa: float = 1.0):
     return jnp.where(abs_delta <= kappa, 0.5 * delta**2, kappa * (abs_delta - 0.5 * kappa))
 
 
-def quantile_huber_loss(z_pred, tau_pred, z_target, target_weights, kappa: float = 1.0):
-    """Eq. 18-20: mean over batch and i of sum_j w'_j |tau_i - 1{delta_ij < 0}| L(delta_ij)/kappa.
+def quantile_huber_terms(z_pred, tau_pred, z_target, target_weights, kappa: float = 1.0):
+    """Eq. 18-20 per prediction: sum_j w'_j |tau_i - 1{delta_ij < 0}| L(delta_ij)/kappa.
 
     z_pred, tau_pred: [B, N]; z_target, target_weights: [B, N'] (weights sum to one).
-    delta_ij = y_j - Z_i. The target is treated as a constant.
+    delta_ij = y_j - Z_i. The target is treated as a constant. -> [B, N].
     """
     z_target = jax.lax.stop_gradient(z_target)
     delta = z_target[:, None, :] - z_pred[:, :, None]  # [B, N, N']
     indicator = (delta < 0).astype(z_pred.dtype)  # [B, N, N']
     rho = jnp.abs(tau_pred[:, :, None] - indicator) * huber(delta, kappa) / kappa  # [B, N, N']
-    per_i = jnp.sum(rho * target_weights[:, None, :], axis=-1)  # [B, N]
-    return jnp.mean(per_i)
+    return jnp.sum(rho * target_weights[:, None, :], axis=-1)  # [B, N]
+
+
+def quantile_huber_loss(z_pred, tau_pred, z_target, target_weights, kappa: float = 1.0):
+    """Eq. 18-20: the mean over batch and i of `quantile_huber_terms`. -> scalar."""
+    return jnp.mean(quantile_huber_terms(z_pred, tau_pred, z_target, target_weights, kappa))
+
+
+def quantile_huber_per_row(z_pred, tau_pred, z_target, target_weights, kappa: float = 1.0):
+    """Eq. 18-20 for each row: the mean over i of `quantile_huber_terms`. -> [B]."""
+    return jnp.mean(quantile_huber_terms(z_pred, tau_pred, z_target, target_weights, kappa),
+                    axis=-1)
 
 
 def cql_gap(z_ood, log_q, z_data):
