@@ -20,17 +20,12 @@ import json
 import subprocess
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 from scipy.stats import spearmanr
 
 from mqncqr import ope
 from mqncqr.evaluate import run_episodes, worst_fraction_mean
-from mqncqr.fractions import fixed_fractions
 from mqncqr.io import read_json, write_json_atomic
-from mqncqr.risk import RiskMeasure
-from mqncqr.train import load_run
 
 ETAS = (0.05, 0.1, 0.25)
 RISKS = ("neutral",) + tuple(f"cvar:{eta:g}" for eta in ETAS)
@@ -41,20 +36,6 @@ def monte_carlo(task, policy, episodes: int, seed: int, gamma: float) -> dict:
     returns, *_ = run_episodes(task.make_env(), policy, episodes, seed, task.max_steps, gamma)
     return {"neutral": float(returns.mean()),
             **{f"cvar:{eta:g}": worst_fraction_mean(returns, eta) for eta in ETAS}}
-
-
-def own_critic(run_dir: Path, obs: np.ndarray, reads: int = 64) -> dict | None:
-    """The run's own critic at (s0, pi(s0)): the mixture's risks over `obs` (the twin
-    critics' mean), or the scalar Q's mean where the critic has no quantiles."""
-    algo, config, _, state, _ = load_run(run_dir)
-    obs = jnp.asarray(obs)
-    action = algo.act(config, state, obs)
-    if algo.quantiles is None:
-        return None
-    z = algo.quantiles(config, state, obs, action, fixed_fractions(len(obs), reads))
-    z = jnp.mean(z, axis=0)  # [S0, K] the members' mean
-    return dict(zip(RISKS, np.asarray(ope.mixture_risk(
-        z, tuple(RiskMeasure.parse(r) for r in RISKS))).tolist(), strict=True))
 
 
 def pick(runs: list[dict], score) -> str:
@@ -132,7 +113,7 @@ def main() -> None:
             ope=result[where], states=where, ope_seconds=result["seconds"],
             monte_carlo=monte_carlo(task, policy, args.episodes, args.seed + 3 * 10**6,
                                     config.gamma),
-            own_critic=own_critic(run_dir, obs),
+            own_critic=ope.own_critic_risks(run_dir, obs, RISKS),
             **{"final_normalized_worst_0.1": final.get("normalized_worst_0.1")}))
         out = dict(settings=settings, commit=commit, rows=rows, summary=summarize(rows))
         write_json_atomic(args.out, out)

@@ -4,6 +4,7 @@ directories from another configuration refused."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -98,6 +99,8 @@ def test_compare_refuses_a_directory_made_with_other_settings(tiny_compare):
     (["--algos", "bc", "--dataset", "nowhere", "--out", "x"], "unknown dataset"),
     (["--algos", "bc", "--steps", "0", "--out", "x"], "steps"),
     (["--algos", "bc"], "--out"),
+    (["--algos", "bc", "--out", "x", "--ope-steps", "5"], "--select ope"),
+    (["--algos", "bc", "--out", "x", "--select", "ope", "--ope-steps", "0"], "steps"),
 ])
 def test_compare_cli_errors_are_one_line(argv, needle, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -113,3 +116,42 @@ def test_compare_refuses_an_out_that_is_a_file_before_training(capsys, tmp_path)
     captured = capsys.readouterr()
     assert "is a file" in captured.err and len(captured.err.strip().splitlines()) == 1
     assert "training" not in captured.out and (tmp_path / "f").read_text() == "keep"
+
+
+def test_select_ope_reports_each_rules_pick_and_caches_the_estimates(tiny_compare):
+    """`--select ope` on finished runs: each decision's `rollouts` pick is the best final
+    worst-0.1 of its group, its `ope` pick the best estimate in RUN/ope.json; a second call
+    reads those files instead of fitting again."""
+    from mqncqr import ope
+
+    out, _, _ = tiny_compare
+    config = ope.OPEConfig(steps=10, ensemble=2, hidden=8, embed_dim=8, n_quantiles=4,
+                           n_target_quantiles=4, batch_size=16, read_quantiles=8)
+    log = []
+    results = compare(["bc", "cql"], "two-paths", "cvar:0.1", [0, 1], STEPS, out,
+                      progress=False, log=log.append, select="ope", ope_config=config)
+    selection = results["selection"]
+    assert selection["risk"] == "cvar:0.1" and len(selection["candidates"]) == 4
+    truth = {c["run"]: c["truth"] for c in selection["candidates"]}
+    for c in selection["candidates"]:
+        saved = json.loads((Path(c["run"]) / "ope.json").read_text())
+        assert c["ope"] == saved["initial_states"]["cvar:0.1"]["estimate"]
+        assert c["own_critic"] is None  # neither BC nor CQL has a quantile critic
+    groups = {d["group"]: d for d in selection["decisions"]}
+    assert set(groups) == {"bc", "cql", "the study: every run"}
+    for d in groups.values():
+        members = [c for c in selection["candidates"]
+                   if d["group"].startswith("the study") or c["label"] == d["group"]]
+        assert d["picks"]["rollouts"]["truth"] == max(m["truth"] for m in members)
+        chosen = max(members, key=lambda m: m["ope"])
+        assert d["picks"]["ope"]["run"] == chosen["run"]
+        assert d["picks"]["ope"]["regret"] == pytest.approx(
+            d["picks"]["rollouts"]["truth"] - truth[chosen["run"]])
+        assert "own_critic" not in d["picks"]
+    md = (out / "results.md").read_text()
+    assert "## Selection without the simulator" in md and "| the study: every run | 4 |" in md
+    stamps = {p: p.stat().st_mtime_ns for p in out.glob("runs/*/ope.json")}
+    again = compare(["bc", "cql"], "two-paths", "cvar:0.1", [0, 1], STEPS, out,
+                    progress=False, log=[].append, select="ope", ope_config=config)
+    assert again["selection"]["candidates"] == selection["candidates"]
+    assert {p: p.stat().st_mtime_ns for p in out.glob("runs/*/ope.json")} == stamps

@@ -594,7 +594,17 @@ def cmd_compare(argv: list[str]) -> int:
     parser.add_argument("--cpus-per-trial", type=float, metavar="N",
                         help="with --backend ray: the CPUs each trial declares (default: all "
                         "of a node's, one trial per node at a time)")
+    parser.add_argument("--select", choices=("last", "ope"), default="last",
+                        help="ope: also estimate each run's CVaR from its dataset alone "
+                        "(`mqncqr ope`, kept in RUN/ope.json) and report which run that "
+                        "estimate, the runs' own critics and the rollouts would each pick "
+                        "(docs/ope.md#choosing-among-runs)")
+    parser.add_argument("--ope-steps", type=int, metavar="N",
+                        help="with --select ope: updates of each estimate (default "
+                        "`mqncqr ope`'s)")
     args = parser.parse_args(argv)
+    if args.ope_steps is not None and args.select != "ope":
+        raise CliError("--ope-steps goes with --select ope")
     if args.backend != "ray" and (args.address or args.cpus_per_trial is not None):
         raise CliError("--address and --cpus-per-trial go with --backend ray")
     backend = None
@@ -626,7 +636,8 @@ def cmd_compare(argv: list[str]) -> int:
         results = run_study(study, args.out, progress=not args.no_progress,
                             log=lambda m: print(m, flush=True),
                             command=" ".join(["mqncqr", "compare", *argv]),
-                            only=tuple(args.only), backend=backend)
+                            only=tuple(args.only), backend=backend, select=args.select,
+                            ope_config=_ope_config(args.ope_steps))
     except TrialsFailed as err:
         failed = [f.record() for f in err.failures]
     else:
@@ -639,6 +650,14 @@ def cmd_compare(argv: list[str]) -> int:
     for f in failed:  # one line per failed trial
         print(f"mqncqr: trial failed: {failed_trial(f)}", file=sys.stderr)
     return 1 if failed else 0
+
+
+def _ope_config(steps: int | None):
+    from mqncqr.ope import OPEConfig
+
+    config = OPEConfig() if steps is None else OPEConfig(steps=steps)
+    config.validate()  # before any training
+    return config
 
 
 # the SACConfig fields `collect` sets from flags of other names, or none (batch_size...)

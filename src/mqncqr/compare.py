@@ -287,19 +287,22 @@ def train_locally(trials: list[Trial], log: Callable[[str], None]) -> list[Trial
 
 def compare(algos, dataset: str, risk: str, seeds, steps: int | None, out,
             progress: bool = True, log: Callable[[str], None] = print,
-            command: str | None = None) -> dict:
+            command: str | None = None, select: str = "last", ope_config=None) -> dict:
     """`mqncqr compare --algos ... --dataset ...`: see `run_study`."""
     return run_study(cli_study(algos, dataset, risk, seeds, steps), out, progress, log,
-                     command)
+                     command, select=select, ope_config=ope_config)
 
 
 def run_study(study: Study, out, progress: bool = True, log: Callable[[str], None] = print,
-              command: str | None = None, only=(), backend=None) -> dict:
+              command: str | None = None, only=(), backend=None, select: str = "last",
+              ope_config=None) -> dict:
     """Train what is missing (the seeds of one dataset and entry in one vmapped program),
     then write OUT/results.json, results.md and the learning curves (one figure per
-    dataset). `backend(trials, log)` trains the trials and returns the ones that failed
-    (default `train_locally`); their runs are left out of the tables and listed under
-    "failed" (raises TrialsFailed if no run of the study is finished)."""
+    dataset). `select="ope"` adds the choice among the runs by their off-policy estimates
+    (:func:`ope_selection`, `ope_config` its estimator). `backend(trials, log)` trains the
+    trials and returns the ones that failed (default `train_locally`); their runs are left
+    out of the tables and listed under "failed" (raises TrialsFailed if no run of the study
+    is finished)."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file; compare writes a folder of runs there")
@@ -329,6 +332,8 @@ def run_study(study: Study, out, progress: bool = True, log: Callable[[str], Non
     if not finished:
         raise TrainingDiverged("every run diverged: " + "; ".join(f["error"] for f in diverged))
     results = summarize(finished, study)
+    if select == "ope":
+        results["selection"] = ope_selection(finished, study, ope_config, log, progress)
     results["diverged"] = diverged
     if failures:  # the key only where a trial failed: else the same file for every backend
         results["failed"] = [f.record() for f in failures]
@@ -341,6 +346,98 @@ def run_study(study: Study, out, progress: bool = True, log: Callable[[str], Non
         results["figure"] = str(figures[0])
         results["figures"] = [str(f) for f in figures]
     return results
+
+
+SELECT = ("last", "ope")
+SELECTION_RULES = ("rollouts", "ope", "own_critic")
+
+
+def _selection_risk(study: Study) -> str:
+    """The estimate a selection ranks by: the study's CVaR, else CVaR_0.1."""
+    from mqncqr.risk import RiskMeasure
+
+    risk = RiskMeasure.parse(study.risk)
+    return str(risk) if risk.kind == "cvar" else "cvar:0.1"
+
+
+def ope_selection(runs: list[PlannedRun], study: Study, config, log, progress: bool) -> dict:
+    """Which run each rule would deploy, per cell (the seeds of one dataset and entry) and per
+    dataset (all its runs), judged by the runs' final worst-0.1 return (the rollouts, which
+    the other rules do not see): `rollouts` (the truth's own choice), `ope` (the highest
+    off-policy CVaR estimate, `ope.evaluate_run_dir`, cached in RUN/ope.json) and
+    `own_critic` (the run's critic's own CVaR at the same states; only where every candidate
+    has a quantile critic). Each pick's regret is the best worst-0.1 minus its own; `random`
+    is the expected regret of a uniform pick."""
+    from mqncqr import ope
+
+    risk = _selection_risk(study)
+    candidates = []
+    for i, p in enumerate(runs):
+        log(f"[ope {i + 1}/{len(runs)}] {_name(p)}: off-policy estimate of its last policy")
+        result = ope.evaluate_run_dir(p.path, config, risks=(risk,), progress=progress)
+        critic = result.get("own_critic")
+        candidates.append(dict(
+            run=str(p.path), dataset=p.dataset, label=p.label, seed=p.seed,
+            truth=read_json(p.path / "summary.json")["final"]["worst_0.1_return"],
+            ope=ope.headline(result)[risk]["estimate"],
+            own_critic=None if critic is None else critic[risk]))
+    cells, datasets = {}, {}
+    for c in candidates:
+        cells.setdefault(f"{c['dataset']}/{c['label']}" if c["dataset"] else c["label"],
+                         []).append(c)
+        datasets.setdefault(f"{c['dataset'] or 'the study'}: every run", []).append(c)
+    groups = dict(cells)
+    if len(cells) > 1:  # else the dataset's group is the cell again
+        groups.update(datasets)
+    score = lambda m, rule: m["truth" if rule == "rollouts" else rule]  # noqa: E731
+    decisions = []
+    for name, members in groups.items():
+        if len(members) < 2:
+            continue
+        best = max(m["truth"] for m in members)
+        picks = {}
+        for rule in SELECTION_RULES:
+            if all(score(m, rule) is not None for m in members):
+                chosen = max(members, key=lambda m, r=rule: score(m, r))
+                picks[rule] = dict(run=chosen["run"], truth=chosen["truth"],
+                                   regret=best - chosen["truth"])
+        decisions.append(dict(group=name, candidates=len(members), picks=picks,
+                              random_regret=best - float(np.mean([m["truth"]
+                                                                  for m in members]))))
+    totals = {}
+    for rule in SELECTION_RULES[1:]:
+        made = [d for d in decisions if rule in d["picks"]]
+        if made:
+            totals[rule] = dict(decisions=len(made), mean_regret=float(np.mean(
+                [d["picks"][rule]["regret"] for d in made])), matches_rollouts=sum(
+                d["picks"][rule]["run"] == d["picks"]["rollouts"]["run"] for d in made))
+    if decisions:
+        totals["random"] = dict(decisions=len(decisions), mean_regret=float(np.mean(
+            [d["random_regret"] for d in decisions])))
+    return dict(risk=risk, truth="final worst_0.1_return", config=dataclasses.asdict(
+        config or ope.OPEConfig()), candidates=candidates, decisions=decisions, totals=totals)
+
+
+def selection_markdown(selection: dict) -> list[str]:
+    lines = ["## Selection without the simulator", "",
+             f"Each group's run picked by the final rollouts (the truth), by the off-policy "
+             f"estimate of {selection['risk']} (`mqncqr ope`) and by the run's own critic; "
+             "each pick's final worst-0.1 return, and its regret (the best one's minus it).",
+             "", "| group | runs | rollouts | ope | own critic | random (expected regret) |",
+             "|---|---|---|---|---|---|"]
+    for d in selection["decisions"]:
+        cells = [f"{Path(d['picks'][r]['run']).name}: {d['picks'][r]['truth']:.2f} "
+                 f"(regret {d['picks'][r]['regret']:.2f})" if r in d["picks"] else "n/a"
+                 for r in SELECTION_RULES]
+        lines.append(f"| {d['group']} | {d['candidates']} | {' | '.join(cells)} | "
+                     f"{d['random_regret']:.2f} |")
+    lines.append("")
+    for rule, total in selection["totals"].items():
+        matched = (f", the rollouts' pick in {total['matches_rollouts']} of "
+                   f"{total['decisions']}" if "matches_rollouts" in total else "")
+        lines.append(f"* {rule}: mean regret {total['mean_regret']:.2f} over "
+                     f"{total['decisions']} decisions{matched}")
+    return lines + [""]
 
 
 def study_runs(study: Study, out: Path, planned: list[PlannedRun]) -> list[PlannedRun]:
@@ -448,6 +545,8 @@ def results_markdown(results: dict) -> str:
                 + ((f" {cited['normalized_mean']} / {cited['normalized_worst_0.1']} |"
                     if cited else " |") if paper else ""))
         lines.append("")
+    if results.get("selection"):
+        lines += selection_markdown(results["selection"])
     for f in results.get("diverged", []):
         lines += [f"**Diverged**: {f['dataset'] or ''} {f['label']} seed {f['seed']}: "
                   f"{f['error']}", ""]

@@ -21,6 +21,7 @@ per ensemble member), so evaluation is as fast as training and compiles once.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from collections.abc import Callable
@@ -399,3 +400,56 @@ def initial_states(task, count: int = 1000, seed: int = 0) -> np.ndarray | None:
     if not is_builtin(task.name):
         return None
     return np.asarray(task.make_env().reset(count, np.random.default_rng(seed)), np.float32)
+
+
+def own_critic_risks(run_dir, obs: np.ndarray, risks: tuple[str, ...] = DEFAULT_RISKS,
+                     reads: int = 64) -> dict | None:
+    """What the run's own critic says of its last policy at the states `obs` [S0, S]: the
+    mixture's risks (the twin critics' mean), or None for a critic without quantiles (the
+    scalar Q of CQL)."""
+    from mqncqr.train import load_run
+
+    algo, config, _, state, _ = load_run(run_dir)
+    if algo.quantiles is None:
+        return None
+    obs = jnp.asarray(obs, jnp.float32)
+    z = algo.quantiles(config, state, obs, algo.act(config, state, obs),
+                       fixed_fractions(len(obs), reads))
+    values = mixture_risk(jnp.mean(z, axis=0), tuple(RiskMeasure.parse(r) for r in risks))
+    return dict(zip(risks, np.asarray(values, np.float64).tolist(), strict=True))
+
+
+def evaluate_run_dir(run_dir, config: OPEConfig | None = None, seed: int = 0,
+                     risks: tuple[str, ...] = DEFAULT_RISKS, progress: bool = True) -> dict:
+    """`mqncqr ope RUN_DIR` on the run's own data with the run's gamma: the result, also
+    written to RUN_DIR/ope.json; a file there made with the same settings, seed and
+    checkpoint step is read instead of fitting again. `own_critic` is added: the run's own
+    critic's reading at the same states (`own_critic_risks`)."""
+    from mqncqr.io import read_json, write_json_atomic
+
+    run_dir = Path(run_dir)
+    policy, described, trained = load_policy_source(run_dir)
+    config = dataclasses.replace(config or OPEConfig(),
+                                 gamma=getattr(trained[1], "gamma", OPEConfig.gamma))
+    path = run_dir / OPE_FILE
+    if path.is_file():
+        saved = read_json(path)
+        if (saved.get("config") == json.loads(json.dumps(dataclasses.asdict(config)))
+                and saved.get("seed") == seed and saved.get("policy") == described
+                and set(risks) <= set(saved.get("start_states", {}))):
+            return saved
+    task, dataset = source_dataset(trained)
+    check_dimensions(described, dataset)
+    initial = initial_states(task, seed=seed)
+    result = dict(policy=described, **evaluate_policy(policy, dataset, config, seed, initial,
+                                                      risks, progress))
+    obs = initial if initial is not None else dataset.observations[start_rows(dataset)]
+    result["own_critic"] = own_critic_risks(run_dir, obs, risks)
+    write_json_atomic(path, result)
+    return result
+
+
+def headline(result: dict) -> dict:
+    """The estimates a selection reads: at the task's initial states where it has them, else
+    at the dataset's start states."""
+    return result.get("initial_states") or result["start_states"]
