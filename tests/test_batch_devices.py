@@ -16,7 +16,7 @@ import pytest
 from conftest import assert_one_line_error, run_cli
 from test_workflow import TINY, TINY_FLAGS, leaves
 
-from mqncqr import blocks, cost, networks
+from mqncqr import cost, networks
 from mqncqr import train as train_module
 from mqncqr.algos import get_algorithm
 from mqncqr.tasks import get_task
@@ -73,21 +73,17 @@ CASES = {
 
 # 4 devices for the paper path (auto takes 4 or 8 on a CPU), 2 for the others; 8 (auto's
 # choice at hopper sizes: 4 states of the 32 per device, blocks of one state) only in a
-# process with 8 devices (test_the_split_across_eight_devices_in_a_process_of_its_own);
-# the sums across devices packed into one buffer each (`blocks.PACK_DEVICE_SUMS`, off by
-# default) on the paper path, whose blocked passes, actor and diagnostics all use them
-SPLITS = [(name, 4 if name == "mqn-cqr-paper-blocked" else 2, False) for name in CASES]
-SPLITS += [("mqn-cqr-paper-blocked", 8, False), ("mqn-cqr-paper-blocked", 2, True)]
+# process with 8 devices (test_the_split_across_eight_devices_in_a_process_of_its_own)
+SPLITS = [(name, 4 if name == "mqn-cqr-paper-blocked" else 2) for name in CASES]
+SPLITS += [("mqn-cqr-paper-blocked", 8)]
 
 
-@pytest.mark.parametrize("name, devices, packed", SPLITS)
-def test_a_batch_split_across_devices_gives_the_one_device_updates(name, devices, packed,
-                                                                    monkeypatch):
+@pytest.mark.parametrize("name, devices", SPLITS)
+def test_a_batch_split_across_devices_gives_the_one_device_updates(name, devices, monkeypatch):
     if devices > len(jax.devices()):
         pytest.skip(f"{devices} devices: run in a process of its own (the next test)")
     monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)  # blocks of the tiny batch: 4 of 8
     monkeypatch.setattr(networks, "BLOCK_MIN_ELEMENTS", 1)
-    monkeypatch.setattr(blocks, "PACK_DEVICE_SUMS", packed)
     algo_name, overrides, seeds = CASES[name]
     one_state, one_metrics, _, one_text = _train_chunks(algo_name, overrides, 1, seeds)
     split_state, split_metrics, chunk, split_text = _train_chunks(
@@ -114,7 +110,7 @@ def test_the_split_across_eight_devices_in_a_process_of_its_own():
     """The 8-device case of the test above, in a pytest process whose JAX has 8 CPU devices
     (this one has conftest's 4: JAX's device count is fixed once it starts)."""
     selected = (f"{__file__}::test_a_batch_split_across_devices_gives_the_one_device_updates"
-                "[mqn-cqr-paper-blocked-8-False]")
+                "[mqn-cqr-paper-blocked-8]")
     env = dict(os.environ, MQNCQR_TEST_CPU_DEVICES="8")
     done = subprocess.run([sys.executable, "-m", "pytest", "-o", "addopts=", "-q", "-p",
                            "no:cacheprovider", "-rs", selected], env=env, capture_output=True,

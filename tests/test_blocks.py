@@ -3,24 +3,16 @@ direct autodiff of the whole batch and NumPy."""
 
 from __future__ import annotations
 
-import contextlib
-import functools
-
 import jax
 import jax.extend
 import jax.numpy as jnp
 import numpy as np
-import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mqncqr import blocks as blocks_module
 from mqncqr.blocks import (
-    batch_split,
     block_sum,
     merge_blocks,
-    packed_psum,
-    rows_apply,
     split_blocks,
 )
 
@@ -148,102 +140,3 @@ def test_data_shared_and_aux_carry_no_gradient_with_or_without_blocks():
     for blocks in (1, 3):
         g_data, g_scale = through(blocks)
         assert not np.any(np.asarray(g_data)) and float(g_scale) == 0.0, blocks
-
-
-@settings(max_examples=10, deadline=None)
-@given(seed=st.integers(0, 2**16))
-def test_packed_psum_equals_the_psum_of_every_leaf_in_one_sum_per_dtype(seed):
-    """The blocked passes' sum across devices: every leaf's psum, exactly (each element is
-    still added across devices alone), as one psum per dtype (one exchange per dtype)."""
-    devices = jax.devices()[:2]
-    mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
-    rng = np.random.default_rng(seed)
-    tree = {"w": rng.standard_normal((2, 3, 4)).astype(np.float32),  # a leading device axis
-            "b": rng.standard_normal((2,)).astype(np.float32),
-            "count": rng.integers(-50, 50, (2, 5)).astype(np.int32),
-            "nested": (rng.standard_normal((2, 1, 1)).astype(np.float32),)}
-    spec = jax.sharding.PartitionSpec("batch")
-
-    def summed(psum):
-        return jax.jit(jax.shard_map(lambda t: psum(jax.tree.map(lambda x: x[0], t)),
-                                     mesh=mesh, in_specs=(spec,),
-                                     out_specs=jax.sharding.PartitionSpec()))
-
-    packed = summed(lambda t: packed_psum(t, "batch"))
-    with _packing(True):
-        got = packed(tree)
-        packed_jaxpr = jax.make_jaxpr(packed)(tree).jaxpr
-    for where, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
-        want = leaf[0] + leaf[1]
-        value = np.asarray(functools.reduce(lambda t, k: t[k.key if hasattr(k, "key") else
-                                                          k.idx], where, got))
-        assert value.dtype == want.dtype and value.shape == want.shape
-        np.testing.assert_array_equal(value, want)
-    operands = _psum_operands(packed_jaxpr)
-    assert operands == [1, 1], operands  # a float32 sum and an int32 sum, one buffer each
-    # what it replaces (and is, with the switch off): a psum per leaf, which XLA combines
-    # into one all-reduce of 4 buffers
-    assert _psum_operands(jax.make_jaxpr(summed(lambda t: jax.lax.psum(t, "batch")))(
-        tree).jaxpr) == [1, 1, 1, 1]
-    with _packing(False):
-        assert _psum_operands(jax.make_jaxpr(summed(lambda t: packed_psum(t, "batch")))(
-            tree).jaxpr) == [1, 1, 1, 1]
-
-
-@contextlib.contextmanager
-def _packing(on: bool):
-    """`blocks.PACK_DEVICE_SUMS` set while tracing inside (a hypothesis test cannot take
-    pytest's function-scoped monkeypatch)."""
-    before, blocks_module.PACK_DEVICE_SUMS = blocks_module.PACK_DEVICE_SUMS, on
-    try:
-        yield
-    finally:
-        blocks_module.PACK_DEVICE_SUMS = before
-
-
-def _psum_operands(jaxpr) -> list:
-    """The operand count of every psum in a jaxpr."""
-    counts = []
-    for eqn in jaxpr.eqns:
-        if eqn.primitive.name.startswith("psum"):
-            counts.append(len(eqn.invars))
-        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
-            counts += _psum_operands(sub)
-    return counts
-
-
-@pytest.mark.parametrize("packed", [True, False])
-def test_rows_apply_under_a_split_batch_gives_the_gradient_of_the_function_itself(packed,
-                                                                                   monkeypatch):
-    """A policy-like forward on a batch split across 2 devices: the same values and parameter
-    gradients as the function on one device, its gradient summed in one psum of one buffer."""
-    rng = np.random.default_rng(3)
-    params = {"w": jnp.asarray(rng.standard_normal((3, 5)), jnp.float32),
-              "b": jnp.asarray(rng.standard_normal(5), jnp.float32)}
-    rows = jnp.asarray(rng.standard_normal((8, 3)), jnp.float32)
-    monkeypatch.setattr(blocks_module, "PACK_DEVICE_SUMS", packed)
-
-    def fn(p, x):  # each row alone -> (two outputs per row)
-        h = jnp.tanh(x @ p["w"] + p["b"])  # [B, 5]
-        return h[:, :2], jnp.exp(h[:, 2:])
-
-    def loss(p, x):
-        mean, scale = rows_apply(fn, p, x)
-        return jnp.sum(mean ** 2) + jnp.sum(jnp.log(scale) * x[:, :1])
-
-    mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:2]), ("batch",))
-    split = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
-
-    def on_mesh(p, x):
-        with batch_split(mesh):
-            return jax.value_and_grad(loss)(p, jax.lax.with_sharding_constraint(x, split))
-
-    value_ref, grads_ref = jax.jit(jax.value_and_grad(loss))(params, rows)
-    value, grads = jax.jit(on_mesh)(params, rows)
-    np.testing.assert_allclose(value, value_ref, rtol=1e-6)
-    for a, b in zip(jax.tree.leaves(grads_ref), jax.tree.leaves(grads), strict=True):
-        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
-    if packed:  # off, the gradient's sums are the partitioner's (none in the jaxpr)
-        assert _psum_operands(jax.make_jaxpr(on_mesh)(params, rows).jaxpr) == [1]
-    with batch_split(None):  # no mesh: the function itself, no custom rule
-        assert "custom_vjp" not in str(jax.make_jaxpr(jax.grad(loss))(params, rows))

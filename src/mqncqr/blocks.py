@@ -22,12 +22,6 @@ from jax.sharding import PartitionSpec
 # the mesh a minibatch is split across while the training step is traced (`batch_split`)
 _BATCH_MESH = contextvars.ContextVar("mqncqr_batch_mesh", default=None)
 
-# True: sums across devices as one flat buffer per dtype (`packed_psum`, `rows_apply`,
-# `replicated_rows`). Off by default: copying every gradient in and out of the buffer costs
-# more than the exchanges it saves (docs/performance.md#one-exchange-per-sum)
-PACK_DEVICE_SUMS = False
-
-
 @contextlib.contextmanager
 def batch_split(mesh):
     """While tracing inside it, the blocked passes (:func:`block_sum`, the by-fraction
@@ -57,89 +51,11 @@ def per_device(local, replicated, batched, blocks: int):
 
     def on_device(replicated, batched):
         summed, stacked = local(replicated, batched)
-        return packed_psum(summed, "batch"), stacked
+        return jax.lax.psum(summed, "batch"), stacked
 
     return jax.shard_map(on_device, mesh=mesh, in_specs=(PartitionSpec(), PartitionSpec("batch")),
                          out_specs=(PartitionSpec(), PartitionSpec("batch")),
                          check_vma=False)(replicated, batched)
-
-
-def packed_psum(tree, axis_name: str):
-    """`lax.psum` of a pytree as one flat buffer per dtype: the same sums (each element is
-    added across devices alone), but one exchange. XLA's CPU runtime meets the other devices
-    once per buffer of an all-reduce, and a critic's gradient is 20 buffers."""
-    if not PACK_DEVICE_SUMS:
-        return jax.lax.psum(tree, axis_name)
-    leaves, treedef = jax.tree.flatten(tree)
-    by_dtype = {}
-    for i, leaf in enumerate(leaves):
-        by_dtype.setdefault(jnp.result_type(leaf), []).append(i)
-    out = list(leaves)
-    for positions in by_dtype.values():
-        flat = jnp.concatenate([jnp.ravel(leaves[i]) for i in positions])  # [sum of sizes]
-        summed = jax.lax.psum(flat, axis_name)
-        start = 0
-        for i in positions:
-            size = jnp.size(leaves[i])
-            out[i] = summed[start:start + size].reshape(jnp.shape(leaves[i]))
-            start += size
-    return jax.tree.unflatten(treedef, out)
-
-
-def replicated_rows(tree):
-    """The rows of `tree` (arrays of one dtype with the same leading axis) on every device of
-    :func:`batch_split`'s mesh, gathered as one packed array: what is then computed from them
-    (the critic's diagnostics on a few rows) runs whole on each device, with no sum across
-    devices. Without a mesh, `tree` itself."""
-    mesh = _BATCH_MESH.get()
-    if mesh is None or not PACK_DEVICE_SUMS:
-        return tree
-    leaves, treedef = jax.tree.flatten(tree)
-    rows = leaves[0].shape[0]
-    flat = jnp.concatenate([x.reshape(rows, -1) for x in leaves], axis=1)  # [b, sum of sizes]
-    flat = jax.lax.with_sharding_constraint(
-        flat, jax.sharding.NamedSharding(mesh, PartitionSpec()))
-    out, start = [], 0
-    for x in leaves:
-        size = x[0].size
-        out.append(flat[:, start:start + size].reshape(x.shape))
-        start += size
-    return jax.tree.unflatten(treedef, out)
-
-
-def rows_apply(fn, params, rows):
-    """fn(params, rows) for a fn that maps each row of `rows` (leading batch axis) alone, such
-    as a policy network's forward. Under :func:`batch_split` its gradient in `params` is
-    computed on each device's rows and summed across devices in one :func:`packed_psum`
-    (the forward is recomputed then: cheap next to a critic); left to XLA's partitioner,
-    the sum is one exchange per parameter array. `rows` carries no gradient. Without a mesh
-    it is fn itself."""
-    if _BATCH_MESH.get() is None or not PACK_DEVICE_SUMS:
-        return fn(params, jax.lax.stop_gradient(rows))
-    return _rows_apply(fn, params, rows)
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _rows_apply(fn, params, rows):
-    return fn(params, rows)
-
-
-def _rows_apply_fwd(fn, params, rows):
-    return fn(params, rows), (params, rows)
-
-
-def _rows_apply_bwd(fn, residuals, cotangent):
-    params, rows = residuals
-
-    def local(params, batched):
-        rows, cotangent = batched
-        return jax.vjp(lambda p: fn(p, rows), params)[1](cotangent)[0], ()
-
-    d_params, _ = per_device(local, params, (rows, cotangent), 1)
-    return d_params, jnp.zeros_like(rows)
-
-
-_rows_apply.defvjp(_rows_apply_fwd, _rows_apply_bwd)
 
 
 def split_blocks(blocks: int, tree):

@@ -23,7 +23,7 @@ from mqncqr.algos.common import (
     temperature_step,
     warm_start_actor_loss,
 )
-from mqncqr.blocks import block_sum, merge_blocks, replicated_rows, rows_apply, split_blocks
+from mqncqr.blocks import block_sum, merge_blocks, split_blocks
 from mqncqr.data.dataset import Batch
 from mqncqr.diagnostics import crossing_ratio, tail_means
 from mqncqr.fractions import SCHEMES, Fractions, fixed_fractions, sample_fractions
@@ -676,7 +676,7 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
                                            config.released_cvar_clip)  # [B, K], [B, K]
 
     def actor_loss_fn(actor_params):
-        mean, log_std = rows_apply(actor.apply, actor_params, batch.obs)  # [B, A] each
+        mean, log_std = actor.apply(actor_params, jax.lax.stop_gradient(batch.obs))  # [B, A]
         action, logp = tanh_gaussian_sample(keys[7], mean, log_std, eps=eps)
         with jax.named_scope("actor_risk"):
             value = actor_risk_sum(config, critic, critic_params, batch.obs, action, risk_at,
@@ -730,15 +730,14 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
 
 def head_diagnostics(critic: Critic, critic_params, batch: Batch, rows: int, key) -> dict:
     """`critic_diagnostics` on `rows` of the batch's states and actions: every (B / rows)-th
-    where that divides, else the first. Spread so, a batch split across devices holds as many
-    of them on each device; they are gathered on each device (`blocks.replicated_rows`): one
-    exchange, then no sum across devices for any of the diagnostics."""
+    where that divides, else the first: spread so, a batch split across devices holds as many
+    of them on each device."""
     size = batch.actions.shape[0]
     if size % rows == 0:
         pick = lambda x: x.reshape((rows, size // rows) + x.shape[1:])[:, 0]  # noqa: E731
     else:
         pick = lambda x: x[:rows]  # noqa: E731
-    obs, actions = replicated_rows((pick(batch.obs), pick(batch.actions)))
+    obs, actions = pick(batch.obs), pick(batch.actions)
     with jax.named_scope("diagnostics"):
         return critic_diagnostics(critic, critic_params, obs, actions, key)
 
