@@ -219,7 +219,9 @@ def test_oraac_critic_matches_a_numpy_forward_pass(seed, f_hidden, width):
         lambda path, x: x * 3e3 if path[-2].key == "head" else x, params)
     got = np.asarray(apply(params, obs, act, tau), np.float64)
     want = _oraac_critic_numpy(params, obs, act, tau)
-    assert got.shape == (BATCH, 5) and np.abs(want).max() > 1e-2
+    # not vacuous: a narrow last layer (f_hidden (8, 4)) can leave most units dead and the
+    # output small (0.006 at seed 1), never zero; the check is relative to its size
+    assert got.shape == (BATCH, 5) and np.abs(want).max() > 1e-6
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5 * np.abs(want).max())
 
 
