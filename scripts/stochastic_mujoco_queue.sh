@@ -37,7 +37,7 @@ penalty() {  # the penalty comparison's cells beyond the table's mqn-cqr (the `c
 }
 
 table hopper-medium/mqn-cqr hopper-medium/cql hopper-medium/bc
-penalty mqn-cqr-location
+penalty mqn-cqr-location mqn-cqr-location-fixed
 table hopper-medium/iqn-cqr hopper-medium/oraac hopper-medium/mqn-cqr-released
 penalty mqn-cqr-none mqn-cqr-paper
 
