@@ -1,8 +1,9 @@
 """Off-policy estimates against Monte Carlo rollouts of the same policies (docs/ope.md).
 
 For each run directory: `mqncqr ope`'s estimate of the last policy's discounted return
-distribution (from the run's own dataset), the discounted returns of rollouts in the run's
-evaluation env, and the run's own critic's reading at the same states. Then, over the runs:
+distribution (from the run's own dataset; `ope.evaluate_run_dir`, which keeps RUN/ope.json),
+the discounted returns of rollouts in the run's evaluation env, and the run's own critic's
+reading at the same states. Then, over the runs:
 the error of the CVaR_0.1 estimate, how often the interval covers the rollouts' value, the
 rank correlation of estimated and measured CVaR_0.1 (and of the estimate with the runs'
 final normalized worst-0.1), and which run each rule would pick. Writes OUT after every run
@@ -26,6 +27,7 @@ from scipy.stats import spearmanr
 from mqncqr import ope
 from mqncqr.evaluate import run_episodes, worst_fraction_mean
 from mqncqr.io import read_json, write_json_atomic
+from mqncqr.tasks import get_task
 
 ETAS = (0.05, 0.1, 0.25)
 RISKS = ("neutral",) + tuple(f"cvar:{eta:g}" for eta in ETAS)
@@ -98,13 +100,11 @@ def main() -> None:
     for run_dir in args.runs:
         if str(run_dir) in done:
             continue
+        result = ope.evaluate_run_dir(run_dir, base, args.seed, RISKS)  # also RUN/ope.json
         policy, described, trained = ope.load_policy_source(run_dir)
-        config = dataclasses.replace(base, gamma=getattr(trained[1], "gamma", 0.99))
-        task, dataset = ope.source_dataset(trained)
-        initial = ope.initial_states(task, seed=args.seed)
-        result = ope.evaluate_policy(policy, dataset, config, args.seed, initial, RISKS)
-        where = "initial_states" if initial is not None else "start_states"
-        obs = initial if initial is not None else dataset.observations[ope.start_rows(dataset)]
+        run = trained[0]
+        task = get_task(run.dataset, run.env, run.stochastic)
+        where = "initial_states" if "initial_states" in result else "start_states"
         summary = read_json(run_dir / "summary.json") if (run_dir / "summary.json").is_file() \
             else {}
         final = summary.get("final") or {}
@@ -112,8 +112,8 @@ def main() -> None:
             run=str(run_dir), algorithm=described["algorithm"], step=described["step"],
             ope=result[where], states=where, ope_seconds=result["seconds"],
             monte_carlo=monte_carlo(task, policy, args.episodes, args.seed + 3 * 10**6,
-                                    config.gamma),
-            own_critic=ope.own_critic_risks(run_dir, obs, RISKS),
+                                    result["config"]["gamma"]),
+            own_critic=result["own_critic"],
             **{"final_normalized_worst_0.1": final.get("normalized_worst_0.1")}))
         out = dict(settings=settings, commit=commit, rows=rows, summary=summarize(rows))
         write_json_atomic(args.out, out)

@@ -501,7 +501,7 @@ def cmd_ope(argv: list[str]) -> int:
     policy, described, trained = ope.load_policy_source(args.source, args.checkpoint)
     values = {f.name: getattr(args, f.name) for f in dataclasses.fields(ope.OPEConfig)}
     if values["gamma"] is None:
-        values["gamma"] = getattr(trained[1], "gamma", 0.99) if trained else 0.99
+        values["gamma"] = ope.run_gamma(trained)
     config = ope.OPEConfig(**values)
     config.validate()
     if args.dataset is None and trained is None:

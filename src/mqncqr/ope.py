@@ -362,6 +362,11 @@ def load_policy_source(source, checkpoint: str = "last"):
     return policy.act, described, None
 
 
+def run_gamma(trained) -> float:
+    """The discount a run trained with (`load_policy_source`'s third value), else 0.99."""
+    return getattr(trained[1], "gamma", OPEConfig.gamma) if trained else OPEConfig.gamma
+
+
 def check_dimensions(described: dict, dataset: TransitionDataset) -> None:
     """ValueError unless the policy of `load_policy_source` reads the dataset's states and
     acts in its action space."""
@@ -429,8 +434,7 @@ def evaluate_run_dir(run_dir, config: OPEConfig | None = None, seed: int = 0,
 
     run_dir = Path(run_dir)
     policy, described, trained = load_policy_source(run_dir)
-    config = dataclasses.replace(config or OPEConfig(),
-                                 gamma=getattr(trained[1], "gamma", OPEConfig.gamma))
+    config = dataclasses.replace(config or OPEConfig(), gamma=run_gamma(trained))
     path = run_dir / OPE_FILE
     if path.is_file():
         saved = read_json(path)
