@@ -504,6 +504,12 @@ def test_cql_released_preset():
     assert (config.min_z_weight, config.lagrange_threshold, config.actor_lr) == (10.0, 10.0,
                                                                                 3e-5)
     assert cql.CQLConfig().actor_first is False
+    # the release's learned temperature starts at 1 (log alpha 0); a fixed one stays `alpha`
+    assert float(cql.init(config, 3, 2, jax.random.PRNGKey(0)).log_alpha) == 0.0
+    default = cql.init(cql.CQLConfig(), 3, 2, jax.random.PRNGKey(0))
+    assert float(default.log_alpha) == pytest.approx(math.log(0.2))
+    with pytest.raises(ValueError, match="alpha_init"):
+        cql.CQLConfig(alpha_init=0.0).validate()
 
 
 # ---------------------------------------------------------------- BC

@@ -75,6 +75,9 @@ def test_a_toml_and_a_json_study_are_the_same_study(tmp_path):
     (("eval_every = 30", "seed = 3"), "set by the study itself"),
     (("[run]", "[runs]"), "unknown key(s) ['runs']"),
     (("seeds = [0, 1]", "seeds = [0, 1"), "not valid TOML"),
+    (("algo = \"bc\"", "algo = \"bc\"\ndatasets = [\"tq\"]"),
+     "algos[0] (bc): datasets ['tq'] are not among the study's ['tp']"),
+    (("algo = \"bc\"", "algo = \"bc\"\ndatasets = []"), "datasets is empty"),
 ])
 def test_a_bad_study_file_gets_one_line_naming_the_file_and_the_entry(tmp_path, edit, needle):
     path = write(tmp_path, GOOD.replace(*edit))
@@ -144,6 +147,26 @@ def test_plan_applies_the_dataset_presets_and_the_protocol_in_order(tmp_path):
     assert runs[0].path == tmp_path / "out" / "runs" / "hopper-medium" / "mqn-released-seed0"
     with pytest.raises(StudyError, match="matches no dataset"):
         plan_study(study, tmp_path / "out", only=("nowhere",))
+
+
+def test_an_entry_runs_only_on_the_datasets_it_lists(tmp_path):
+    """An entry whose per-task preset exists for some datasets only (O-RAAC's) names them."""
+    two = GOOD.replace('[[algos]]\nalgo = "bc"', '[[datasets]]\nname = "hopper-medium"\n'
+                       'path = "two-paths"\n[[algos]]\nalgo = "bc"')
+    study = load_study(write(tmp_path, two.replace(
+        'algo = "bc"', 'algo = "bc"\ndatasets = ["hopper-medium"]')))
+    cells = {(r.dataset, r.label) for r in plan_study(study, tmp_path / "out", progress=False)}
+    assert cells == {("hopper-medium", "bc"), ("tp", "mqn-released"),
+                     ("hopper-medium", "mqn-released")}
+    with pytest.raises(StudyError, match="matches no dataset"):
+        plan_study(study, tmp_path / "out", only=("tp/bc",))
+    oraac = two.replace('algo = "bc"', 'algo = "oraac"\npreset = ["oraac-{dataset}"]')
+    with pytest.raises(StudyError, match="unknown preset 'oraac-tp'"):
+        plan_study(load_study(write(tmp_path, oraac)), tmp_path / "out")
+    study = load_study(write(tmp_path, oraac.replace(
+        'algo = "oraac"', 'algo = "oraac"\ndatasets = ["hopper-medium"]')))
+    runs = plan_study(study, tmp_path / "out", progress=False, only=("hopper-medium/oraac",))
+    assert runs and runs[0].config.gamma == 0.9  # O-RAAC's hopper-medium setting
 
 
 @pytest.fixture(scope="module")

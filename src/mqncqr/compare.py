@@ -77,7 +77,8 @@ def plan_study(study: Study, out, progress: bool = True, only=()) -> list[Planne
         except ValueError as err:
             raise StudyError(f"{where}: {err}" if spec.name else str(err)) from None
         for entry in study.entries:
-            if only and spec.name not in only and f"{spec.name}/{entry.label}" not in only:
+            if not entry.runs_on(spec) or (only and spec.name not in only
+                                            and f"{spec.name}/{entry.label}" not in only):
                 continue
             algo = get_algorithm(entry.algo)
             config = task.configure(algo.default_config())

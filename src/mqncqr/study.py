@@ -19,6 +19,7 @@ from a study file, TOML or JSON (`--study FILE`, e.g. `studies/stochastic_mujoco
     label = "mqn-cqr-released"  # default: the algorithm's name; must be unique
     preset = ["{dataset}-cvar0.1", "released"]   # {dataset}: the dataset's name
     set = { min_z_weight = 5.0 }
+    datasets = ["hopper-medium"]   # optional: the datasets it runs on (default: all)
 
 `${MQNCQR_DATA_DIR}` (and any other variable) is expanded; unset, it is the project's data
 folder (`data.formats.project_root`, `~/.mqncqr/datasets`), where `scripts/make_datasets.py`
@@ -42,7 +43,7 @@ from mqncqr.train import SEED_LIMIT, RunArgs
 
 _TOP_KEYS = {"seeds", "steps", "risk", "preset", "run", "datasets", "algos", "vmap_seeds"}
 _DATASET_KEYS = {"name", "path", "env", "stochastic", "paper"}
-_ENTRY_KEYS = {"algo", "label", "preset", "set"}
+_ENTRY_KEYS = {"algo", "label", "preset", "set", "datasets"}
 # RunArgs fields a study decides per run itself (or that belong to one `mqncqr train` call)
 _RUN_FIELDS_NOT_SET = {"algo", "dataset", "env", "stochastic", "seed", "seeds", "out", "preset",
                        "steps", "progress"}
@@ -67,6 +68,10 @@ class Entry:
     label: str
     preset: tuple[str, ...] = ()
     overrides: tuple = ()  # (field, value) pairs of the algorithm's config
+    datasets: tuple[str, ...] = ()  # the dataset names it runs on; empty: every one
+
+    def runs_on(self, dataset: DatasetSpec) -> bool:
+        return not self.datasets or dataset.name in self.datasets
 
 
 @dataclasses.dataclass(frozen=True)
@@ -322,9 +327,17 @@ def load_study(path: str | Path) -> Study:
         if label is not None and not isinstance(label, str):
             raise StudyError(f"{where}: label must be a string")
         where = f"{where} ({label or item['algo']})"
-        entries.append(build_entry(item["algo"], label, common + _strings(
+        entry = build_entry(item["algo"], label, common + _strings(
             item.get("preset", []), f"{where}: preset"), _table(item.get("set", {}),
-                                                                f"{where}: set"), where))
+                                                                f"{where}: set"), where)
+        only = _strings(item.get("datasets", []), f"{where}: datasets")
+        names = [d.name for d in datasets]
+        if "datasets" in item and not only:
+            raise StudyError(f"{where}: datasets is empty; list some of {names}")
+        unknown = sorted(set(only) - set(names))
+        if unknown:
+            raise StudyError(f"{where}: datasets {unknown} are not among the study's {names}")
+        entries.append(dataclasses.replace(entry, datasets=only))
     seeds = raw.get("seeds", [0, 1, 2])
     if not isinstance(seeds, list):
         raise StudyError(f"{src}: seeds must be a list of integers")

@@ -70,7 +70,11 @@ class CQLConfig:
     learn_alpha: bool = True
     """Learn the entropy temperature (else keep it fixed at `alpha`)."""
     alpha: float = 0.2
-    """Entropy temperature: the fixed value, or the initial value when learned."""
+    """Entropy temperature: the fixed value, and the initial value when learned unless
+    `alpha_init` is set."""
+    alpha_init: float | None = None
+    """Initial value of the learned temperature; None: `alpha`. (The release's CQL starts a
+    learned one at 1, log alpha 0, and keeps a fixed one at 0.2.)"""
     alpha_lr: float = 3e-4
     """Adam learning rate of log alpha."""
     target_entropy: float | None = None
@@ -97,7 +101,8 @@ class CQLConfig:
         """Raise ValueError naming the first bad field."""
         check_fields(self, counts=("hidden", "q_layers", "actor_hidden", "batch_size",
                                    "num_penalty_actions"),
-                     positive=("critic_lr", "actor_lr", "lagrange_lr", "alpha_lr", "alpha"),
+                     positive=("critic_lr", "actor_lr", "lagrange_lr", "alpha_lr", "alpha")
+                     + (("alpha_init",) if self.alpha_init is not None else ()),
                      unit=("gamma",), rates=("target_update_rate",),
                      nonnegative=("min_z_weight", "bc_warmup_steps"))
 
@@ -120,7 +125,8 @@ def init(config: CQLConfig, obs_dim: int, act_dim: int, key) -> TrainState:
     q_params = ensemble_init(config.q_net, critic_key, jnp.zeros((1, obs_dim)),
                              jnp.zeros((1, act_dim)))
     actor_tx, critic_tx, alpha_tx, lagrange_tx = _optimizers(config)
-    log_alpha = jnp.asarray(math.log(config.alpha), jnp.float32)
+    alpha = config.alpha if config.alpha_init is None else config.alpha_init
+    log_alpha = jnp.asarray(math.log(alpha), jnp.float32)
     log_alpha_prime = jnp.asarray(0.0, jnp.float32)
     copy = lambda tree: jax.tree.map(jnp.array, tree)  # noqa: E731
     return TrainState(

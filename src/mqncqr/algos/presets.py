@@ -11,7 +11,8 @@
   (tests/test_released_crosscheck.py, scripts/released_crosscheck.py).
 * `cql-released` (the `cql` baseline): what the released code's CQL (`sac/cql.py`) does
   differently: 2 hidden layers per Q network, its order of updates (`actor_first`), target
-  entropy -3 and the temperature learned at its default actor rate, 3e-5. Give a per-task
+  entropy -3 and a learned temperature that starts at 1 and learns at its default actor
+  rate, 3e-5. Give a per-task
   preset after it for the weight, threshold, actor rate and learned temperature, as the
   release's `train_offline.py` does.
 * `{env}-{level}-neutral` / `{env}-{level}-cvar0.1`: the per-task settings behind the paper's
@@ -72,7 +73,8 @@ MUJOCO_CPU = dict(hidden=64, actor_hidden=256, n_quantiles=8, n_target_quantiles
                   actor_lr=1e-4, target_update_rate=0.02, bc_warmup_steps=10_000,
                   vae_hidden=(256, 256), perturb_hidden=(64, 64))
 # the released code's CQL (`sac/cql.py` there; docs/algorithm.md#baselines)
-CQL_RELEASED = dict(q_layers=2, actor_first=True, target_entropy=-3.0, alpha_lr=3e-5)
+CQL_RELEASED = dict(q_layers=2, actor_first=True, target_entropy=-3.0, alpha_init=1.0,
+                    alpha_lr=3e-5)
 # O-RAAC's per-task settings (`oraac` baseline), its json_params/ORAAC/Params_{cheetah,hopper,
 # walker}_{medium,expert}.json: the risk (cheetah: RISK_DISTORTION "wang", whose
 # Wang_distortion() takes its default eta -0.75, alpha_cvar unused; else CVaR_0.1), lambda,
