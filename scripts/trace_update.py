@@ -130,7 +130,7 @@ def main():
     parser.add_argument("--json", help="write the trace summary here")
     parser.add_argument("--patch", nargs="*", default=[], metavar="MODULE.NAME=JSON",
                         help="module constants set while the program is traced "
-                        "(networks.WEIGHTED_SUM_WINDOW=false)")
+                        "(networks.BLOCK_MIN_ROWS=1)")
     args = parser.parse_args()
     patches = parse_patches(parser, args.patch)
     with constants(patches):

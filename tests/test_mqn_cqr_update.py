@@ -379,8 +379,8 @@ def test_critic_loss_equals_the_loss_written_out(overrides, monkeypatch):
 def test_actor_risk_sum_in_blocks_equals_estimate_risk(overrides, monkeypatch):
     """`actor_risk_sum` (whole batch, and 4 blocks with its action gradient computed block by
     block; reading the whole set, and for a low-tail risk only the window its weights need)
-    against sum_s min_k estimate_risk(...) of the whole set: the same value and action
-    gradient."""
+    against sum_s min_k sum_j weights_j Z_k(s, a, tau_j) of the whole set: the same value and
+    action gradient."""
     state = _initial_state("mqn")
     monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
     monkeypatch.setattr(networks, "BLOCK_MIN_ELEMENTS", 1)
@@ -396,8 +396,13 @@ def test_actor_risk_sum_in_blocks_equals_estimate_risk(overrides, monkeypatch):
                                config.released_cvar_clip)  # [E, B]
         return jnp.min(values, axis=0)
 
-    def reference(config, action):
-        return jnp.sum(per_state(config, action))
+    def reference(config, action):  # the whole set: sum_k weights_k Z(s, a, tau_k)
+        risk = mqn_cqr.RiskMeasure.parse(config.risk)
+        fractions, weights = mqn_cqr.risk_fractions(
+            config.critic_net, risk, key, BATCH, config.n_risk_quantiles,
+            config.fraction_scheme, config.released_cvar_clip)
+        z = config.critic_net.quantiles(state.critic_params, obs, action, fractions)
+        return jnp.sum(jnp.min(jnp.sum(z * weights, axis=-1), axis=0))
 
     def blocked(config, action):
         risk = mqn_cqr.RiskMeasure.parse(config.risk)
@@ -410,9 +415,7 @@ def test_actor_risk_sum_in_blocks_equals_estimate_risk(overrides, monkeypatch):
     def run(fn, config):
         return jax.jit(jax.value_and_grad(lambda a: jnp.sin(fn(config, a))))(action)
 
-    with monkeypatch.context() as patch:  # the reference reads the whole set
-        patch.setattr(networks, "WEIGHTED_SUM_WINDOW", False)
-        v_ref, g_ref = run(reference, _config(**overrides))
+    v_ref, g_ref = run(reference, _config(**overrides))
     # the sum of B values can nearly cancel: its rounding scales with the values, not the sum
     scale = float(jnp.sum(jnp.abs(per_state(_config(**overrides), action))))
     for blocks in (1, 4):
@@ -560,17 +563,6 @@ def test_penalty_gaps_by_fraction_equal_the_whole_set(overrides, monkeypatch):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
 
 
-def _reduce_or_rows(jaxpr) -> set:
-    """The leading sizes of the operands of every `any` (reduce_or) in a jaxpr."""
-    rows = set()
-    for eqn in jaxpr.eqns:
-        if eqn.primitive.name == "reduce_or" and eqn.invars[0].aval.ndim > 1:
-            rows.add(eqn.invars[0].aval.shape[0])
-        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
-            rows |= _reduce_or_rows(sub)
-    return rows
-
-
 @pytest.mark.parametrize("window, anchor", [(True, "bottom"), (True, "median"),
                                            (False, "bottom")])
 def test_paper_penalty_in_prediction_equals_the_penalty_alone(monkeypatch, window, anchor):
@@ -610,12 +602,6 @@ def test_paper_penalty_in_prediction_equals_the_penalty_alone(monkeypatch, windo
                                                       fractions, jnp.asarray(3)),
             jnp.asarray(0.0)))(state.critic_params))
         assert ("scan" in jaxpr) == blocked, config.critic_batch_blocks
-    if window:  # the bottom anchor's window is read from one row: no reduction over the batch
-        closed = jax.make_jaxpr(lambda p: mqn_cqr.critic_loss_of(
-            p, fused, batch, pred, target, targ.weights, (ood_action, jnp.zeros((BATCH, 1)),
-                                                          fractions, jnp.asarray(3)),
-            jnp.asarray(0.0)))(state.critic_params)
-        assert (BATCH in _reduce_or_rows(closed.jaxpr)) == (anchor == "median")
     lanes = jax.jit(jax.vmap(loss_and_grad(fused), in_axes=(None, 0)))
     lanes_jaxpr = str(jax.make_jaxpr(lanes)(state.critic_params, jnp.asarray([3, 19])))
     assert ("cond[" in lanes_jaxpr) == window

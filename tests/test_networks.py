@@ -3,9 +3,9 @@ fractions."""
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import itertools
+import unittest.mock
 
 import flax.linen as nn
 import jax
@@ -1002,22 +1002,13 @@ def test_offset_weights_reproduce_the_offsets(n, data):
     if anchor == "bottom" and gap_weight == "count":  # closed form: 1/(10N) up to the index
         np.testing.assert_allclose(weights, np.where(np.arange(n) <= index, 1 / (10 * n), 0)
                                    * np.ones((3, 1)), rtol=1e-6)
-    if critic.offset_weights_shared():  # one row gives every row's
-        np.testing.assert_array_equal(weights, np.broadcast_to(weights[:1], weights.shape))
 
 
-@pytest.mark.parametrize("anchor", ANCHORS)
-@pytest.mark.parametrize("gap_weight", GAP_WEIGHTS)
-def test_offset_weights_are_called_shared_only_where_no_row_can_differ(anchor, gap_weight):
-    """`offset_weights_shared` (the penalty window read from one row) is False wherever two
-    sets of fractions give different weights: one set below 0.5 and one above do."""
+def test_an_iqn_reads_its_quantile_through_a_one_hot():
+    """An IQN's quantile k is its own column: offset weights one-hot at k in every row."""
     tau = jnp.asarray(np.stack([np.linspace(0.01, 0.4, 6), np.linspace(0.6, 0.99, 6)]),
                       jnp.float32)
-    critic = _critic(anchor=anchor, gap_weight=gap_weight)
-    weights = np.asarray(critic.offset_weights(tau, 1))
-    assert critic.offset_weights_shared() == np.array_equal(weights[0], weights[1])
-    iqn = dataclasses.replace(critic, kind="iqn")
-    assert iqn.offset_weights_shared()
+    iqn = _critic(kind="iqn")
     np.testing.assert_array_equal(np.asarray(iqn.offset_weights(tau, 1)),
                                   np.broadcast_to(np.eye(6)[1], (2, 6)))
 
@@ -1057,14 +1048,12 @@ def test_quantiles_in_blocks_equal_the_whole_batch(mqn_params, iqn_params, kind,
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
 
 
-@pytest.mark.parametrize("dtype, copy", [(None, True), (None, False), (jnp.bfloat16, True)])
-def test_dense_as_rows_equals_dense_on_lead_axes(dtype, copy, monkeypatch):
+@pytest.mark.parametrize("dtype", [None, jnp.bfloat16])
+def test_dense_as_rows_equals_dense_on_lead_axes(dtype):
     """`rows_dot_general` (the matmul read as rows [R, K]) gives nn.Dense's values and
     gradients on inputs with several lead axes, in fp32 (its weight gradient from a
-    transposed copy of the rows or not, `ROWS_WEIGHT_GRADIENT_COPY`: the copy is in the
-    program only where asked, fp32) and with bf16 inputs; its fp32 values equal a NumPy
-    matmul."""
-    monkeypatch.setattr(networks, "ROWS_WEIGHT_GRADIENT_COPY", copy)
+    transposed copy of the rows, `rows_matmul`: in the program only in fp32) and with bf16
+    inputs; its fp32 values equal a NumPy matmul."""
     rng = np.random.default_rng(3)
     x = rng.standard_normal((3, 4, 5, 16)).astype(np.float32)
     cotangent = rng.standard_normal((3, 4, 5, 8)).astype(np.float32)
@@ -1081,7 +1070,7 @@ def test_dense_as_rows_equals_dense_on_lead_axes(dtype, copy, monkeypatch):
     assert out.shape == (3, 4, 5, 8) and out.dtype == jnp.float32
     jaxpr = str(jax.make_jaxpr(jax.grad(lambda p: jnp.sum(rows.apply(p, x) * cotangent)))(
         params))
-    assert ("optimization_barrier" in jaxpr) == (copy and dtype is None)
+    assert ("optimization_barrier" in jaxpr) == (dtype is None)
     for a, b in zip(jax.tree.leaves((out, grads)), jax.tree.leaves((out_plain, grads_plain)),
                     strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
@@ -1091,12 +1080,10 @@ def test_dense_as_rows_equals_dense_on_lead_axes(dtype, copy, monkeypatch):
                                    atol=1e-5)
 
 
-@pytest.mark.parametrize("flat", ["mix", "all"])
-def test_critic_layers_read_as_rows_give_the_same_quantiles_and_gradients(mqn_params, flat,
-                                                                          monkeypatch):
-    """The critic with its layers read as rows (networks.FLAT_ROWS) equals the plain one,
-    values and parameter gradients; and the switch reaches the compiled program: only
-    with it does the third layer's matmul see 2-D rows."""
+def test_the_critics_third_layer_reads_rows_and_gives_a_plain_dense_s_values(mqn_params):
+    """The third layer's matmul sees 2-D rows [(E,) B x N, H] in the compiled program, and
+    the critic's quantiles and parameter gradients equal the same critic whose Dense layers
+    all use flax's own matmul on the lead axes."""
     critic = _critic(anchor="bottom", gap_weight="count", nonneg="relu")
     rng = np.random.default_rng(4)
     obs = rng.standard_normal((6, OBS)).astype(np.float32)
@@ -1107,43 +1094,41 @@ def test_critic_layers_read_as_rows_give_the_same_quantiles_and_gradients(mqn_pa
     def loss(p):
         return jnp.sum(jnp.sin(critic.quantiles(p, obs, act, fractions)))
 
-    def run(mode):
-        monkeypatch.setattr(networks, "FLAT_ROWS", mode)
-        jaxpr = str(jax.make_jaxpr(jax.grad(loss))(mqn_params))
-        return jax.value_and_grad(loss)(mqn_params), jaxpr
-
-    (value, grads), jaxpr = run(flat)
-    (value_plain, grads_plain), jaxpr_plain = run("none")
+    jaxpr = str(jax.make_jaxpr(jax.grad(loss))(mqn_params))
+    value, grads = jax.value_and_grad(loss)(mqn_params)
+    dense = networks._dense
+    plain = lambda features, matmul_dtype="float32", role="other": dense(  # noqa: E731
+        features, matmul_dtype)  # every layer flax's own matmul
+    with unittest.mock.patch.object(networks, "_dense", plain):
+        plain_jaxpr = str(jax.make_jaxpr(jax.grad(loss))(mqn_params))
+        value_plain, grads_plain = jax.value_and_grad(loss)(mqn_params)
     np.testing.assert_allclose(value, value_plain, rtol=1e-5, atol=1e-5)
     for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(grads_plain), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * max(1.0, np.abs(b).max()))
     rows = f"{6 * 8},{critic.hidden}]"  # [(E,) B x N, H]: the third layer's input as rows
-    assert rows in jaxpr and rows not in jaxpr_plain
+    assert rows in jaxpr and rows not in plain_jaxpr
 
 
-def test_scalar_q_read_as_rows_equals_the_plain_q(monkeypatch):
-    """ScalarQ with its inputs read as rows (networks.FLAT_Q_ROWS) gives the plain network's
-    values and gradients on broadcast lead axes and on one unbatched input, and the switch
-    reaches the program (its hidden layers see [R, H] rows only with it)."""
+def test_scalar_q_read_as_rows_equals_a_numpy_mlp():
+    """ScalarQ reads its inputs as rows [R, S+A]: on broadcast lead axes and on one
+    unbatched input it gives a NumPy MLP's values on the concatenated inputs, and its
+    hidden layers see [R, H] rows."""
     rng = np.random.default_rng(6)
     obs = rng.standard_normal((3, 1, OBS)).astype(np.float32)
     act = rng.uniform(-1, 1, (3, 4, ACT)).astype(np.float32)
     q = networks.ScalarQ(hidden=16, layers=2)
     params = q.init(jax.random.PRNGKey(0), obs, act)
-
-    def run(flat):
-        monkeypatch.setattr(networks, "FLAT_Q_ROWS", flat)
-        loss = lambda p: jnp.sum(jnp.sin(q.apply(p, obs, act)))  # noqa: E731
-        single = q.apply(params, obs[0, 0], act[0, 0])
-        return (q.apply(params, obs, act), jax.grad(loss)(params), single,
-                str(jax.make_jaxpr(jax.grad(loss))(params)))
-
-    out, grads, single, jaxpr = run(True)
-    out_plain, grads_plain, single_plain, jaxpr_plain = run(False)
+    h = np.concatenate([np.broadcast_to(obs, (3, 4, OBS)), act], -1).astype(np.float64)
+    layers = params["params"]
+    for name in ("Dense_0", "Dense_1"):
+        h = np.maximum(h @ np.asarray(layers[name]["kernel"]) + np.asarray(layers[name]["bias"]),
+                       0)
+    expected = (h @ np.asarray(layers["Dense_2"]["kernel"]) + np.asarray(
+        layers["Dense_2"]["bias"]))[..., 0]
+    out = q.apply(params, obs, act)
+    single = q.apply(params, obs[0, 0], act[0, 0])
     assert out.shape == (3, 4) and single.shape == ()
-    np.testing.assert_allclose(out, out_plain, rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(single, single_plain, rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(single, out[0, 0], rtol=1e-5, atol=1e-6)
-    for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(grads_plain), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
-    assert "f32[12,16]" in jaxpr and "f32[12,16]" not in jaxpr_plain
+    np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(single, expected[0, 0], rtol=1e-5, atol=1e-5)
+    loss = lambda p: jnp.sum(jnp.sin(q.apply(p, obs, act)))  # noqa: E731
+    assert "f32[12,16]" in str(jax.make_jaxpr(jax.grad(loss))(params))

@@ -23,17 +23,11 @@ ANCHORS = ("bottom", "median")
 MATMUL_DTYPES = ("float32", "bfloat16")
 
 
-# Which Dense layers of the critics read their input as rows [R, K] (R the product of the
-# lead axes): "all", "mix" (the third layer's, where the FLOP are) or "none". As rows, a
-# layer's weight gradient contracts one axis instead of several, which spares XLA's CPU
-# backend a transposing copy of the output gradient per matmul
-# (docs/performance.md#matmul-layouts-the-fraction-embedding-bf16).
-FLAT_ROWS = "mix"
-# A layer read as rows computes its weight gradient from a transposed copy of its input
-# (`rows_matmul`), True, or lets autodiff contract the rows of both operands, False
-ROWS_WEIGHT_GRADIENT_COPY = True
-# ScalarQ (CQL's and SAC's critics) reads its inputs as rows [R, S+A] for the same reason
-FLAT_Q_ROWS = True
+# The critics' third layer (role "mix", where the FLOP are) and ScalarQ read their input as
+# rows [R, K] (R the product of the lead axes): a weight gradient then contracts one axis
+# instead of several, which spares XLA's CPU backend a transposing copy of the output
+# gradient per matmul (docs/performance.md#matmul-layouts-the-fraction-embedding-bf16).
+
 # How `Critic.read_index_reduced` back-propagates each fraction's column (the third layer's
 # LayerNorm, ReLU, 256 -> 1 output and non-negativity): "row-stats" keeps five numbers per
 # row from the forward loop, and the backward is elementwise work and column sums, with no
@@ -43,10 +37,6 @@ COLUMN_BACKWARD = "row-stats"
 # the critics' LayerNorm epsilon by default (flax's; the released PyTorch code's is 1e-5: the
 # field `layer_norm_eps`), which `ColumnByRows` reproduces by hand
 LAYER_NORM_EPSILON = 1e-6
-# Critic.weighted_sum(window=True) on a full set: evaluate only the smallest window of
-# fractions, of N/8, N/4, N/2 or N, that holds every weighted column (True), or the whole set
-# (False; for A/Bs)
-WEIGHTED_SUM_WINDOW = True
 
 
 def dense_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None,
@@ -62,7 +52,7 @@ def dense_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_ele
     if as_rows:
         lhs = lhs.reshape(-1, lhs.shape[-1])  # [R, K]
         dimension_numbers = (((1,), rhs_contracting), batch)
-    if (as_rows and ROWS_WEIGHT_GRADIENT_COPY and dtype is None and precision is None
+    if (as_rows and dtype is None and precision is None
             and preferred_element_type is None and rhs_contracting == (0,) and rhs.ndim == 2):
         return rows_matmul(lhs, rhs).reshape(lead + rhs.shape[-1:])
     out = jax.lax.dot_general(lhs, rhs, dimension_numbers, precision=precision,
@@ -75,8 +65,7 @@ def rows_matmul(x, w):
     """x [R, K] @ w [K, F] -> [R, F], whose weight gradient x^T g reads a transposed copy of
     x: XLA's CPU backend runs a dot that contracts the rows of both operands on a slower
     kernel than YNNPACK's, so the copy (an `optimization_barrier` keeps it) pays for itself
-    (`ROWS_WEIGHT_GRADIENT_COPY`,
-    docs/performance.md#matmul-layouts-the-fraction-embedding-bf16)."""
+    (docs/performance.md#matmul-layouts-the-fraction-embedding-bf16)."""
     return x @ w
 
 
@@ -99,10 +88,10 @@ rows_dot_general = functools.partial(dense_dot_general, as_rows=True)
 
 def _dense(features: int, matmul_dtype: str = "float32", role: str = "other") -> nn.Dense:
     """nn.Dense with fp32 parameters; its matmul in `matmul_dtype` (fp32 out either way).
-    role "mix": the third layer (see FLAT_ROWS)."""
+    role "mix": the critics' third layer, read as rows."""
     if matmul_dtype not in MATMUL_DTYPES:
         raise ValueError(f"matmul_dtype={matmul_dtype!r}: choose one of {MATMUL_DTYPES}")
-    as_rows = FLAT_ROWS == "all" or (FLAT_ROWS == "mix" and role == "mix")
+    as_rows = role == "mix"
     dtype = jnp.bfloat16 if matmul_dtype == "bfloat16" else None
     if not as_rows and dtype is None:
         return nn.Dense(features)
@@ -427,12 +416,6 @@ class Critic:
                                    tau.shape)
         return self.column_weights(tau, one_hot)
 
-    def offset_weights_shared(self) -> bool:
-        """Whether :meth:`offset_weights` of an index is the same for every sorted set of
-        fractions, so that one row gives every row's: an IQN's one-hot, and the bottom
-        anchor's `count` weights (c_j = 1/(10N) for j <= index, whatever the tau_j)."""
-        return self.kind == "iqn" or (self.anchor == "bottom" and self.gap_weight == "count")
-
     def column_weights(self, tau, weights):
         """c with sum_k weights_k Z(tau)_k = sum_k weights_k base + sum_j c_j column_j: the
         transpose of the offsets' linear map applied to the weights (an IQN's columns are its
@@ -447,7 +430,7 @@ class Critic:
     def reads_window(self, fractions: Fractions, window: bool) -> bool:
         """Whether :meth:`weighted_sum` with `window` reads these fractions through a window
         (a full set of at least 8, read unblocked) rather than whole."""
-        return (window and WEIGHTED_SUM_WINDOW and fractions.full and self.batch_blocks == 1
+        return (window and fractions.full and self.batch_blocks == 1
                 and fractions.tau.shape[-1] >= 8)
 
     def weighted_sum(self, params, obs, act, fractions: Fractions, weights, window: bool = False):
@@ -995,11 +978,9 @@ class ScalarQ(nn.Module):
         lead = jnp.broadcast_shapes(obs.shape[:-1], act.shape[:-1])
         obs = jnp.broadcast_to(obs, lead + obs.shape[-1:])
         act = jnp.broadcast_to(act, lead + act.shape[-1:])
-        h = jnp.concatenate([obs, act], axis=-1)  # [..., S+A]
-        if FLAT_Q_ROWS:
-            h = h.reshape(-1, h.shape[-1])  # [R, S+A]
+        h = jnp.concatenate([obs, act], axis=-1).reshape(-1, obs.shape[-1] + act.shape[-1])
         for _ in range(self.layers):
-            h = nn.relu(nn.Dense(self.hidden)(h))  # [..., H]
+            h = nn.relu(nn.Dense(self.hidden)(h))  # [R, H]
         return nn.Dense(1)(h)[..., 0].reshape(lead)  # [...]
 
 

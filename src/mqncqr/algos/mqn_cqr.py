@@ -438,12 +438,6 @@ def gap_weight_in_loss(config: MQNCQRConfig, log_alpha_prime):
     return jax.lax.stop_gradient(slope(jnp.zeros(1))[0])
 
 
-# `prediction_terms` reads the penalty window from one row of weights where every row's are
-# the same (`Critic.offset_weights_shared`); False reads it from the whole batch (the A/B of
-# docs/performance.md#windowed-reads)
-WINDOW_FROM_ONE_ROW = True
-
-
 def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pred: Fractions,
                      target, target_weights, data_weight, penalty=None):
     """The critic loss's terms that read Z at the dataset actions, and their gradient.
@@ -479,13 +473,9 @@ def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pre
     sizes = read_window_sizes(n)
     c = first = size_index = None
     if window:
-        # where the weights are the same in every row, the window is read from one row: no
-        # reduction over the batch, which a split batch would sum across its devices
-        rows = 1 if WINDOW_FROM_ONE_ROW and critic.offset_weights_shared() else batch
         c = jax.lax.stop_gradient(critic.offset_weights(
-            jnp.broadcast_to(pred.tau, (batch, n))[:rows], index))  # [rows, N]
+            jnp.broadcast_to(pred.tau, (batch, n)), index))  # [B, N]
         first, size_index = read_window(c, sizes)
-        c = jnp.broadcast_to(c, (batch, n))  # [B, N]
 
     def terms(params, _, data, shared, branch=None):  # b states -> their share of the sums
         o, a, tau, widths, y, y_weights, a_ood, c = data
