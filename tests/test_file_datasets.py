@@ -317,3 +317,30 @@ def test_compare_takes_a_file_its_env_presets_and_overrides(relabelled, capsys):
     assert saved["run"]["env"] == "Hopper-v5" and saved["run"]["steps"] == 20
     assert saved["run"]["eval_episodes"] == 50  # the protocol's
     assert results["rows"][1]["mean_abs_angle"] is not None
+
+
+def test_an_mqn_on_a_file_defaults_to_the_location_penalty_under_a_fixed_weight(relabelled):
+    """A dataset file's task: the MQN critic takes `location` and no Lagrange rule; IQN-CQR
+    and CQL keep their own defaults; the per-task presets and `released-code` restore the
+    released `cql` gap (with the task's threshold), on any config that has a penalty."""
+    from mqncqr.algos import get_algorithm
+    from mqncqr.algos.presets import apply_presets
+    from mqncqr.tasks import get_task
+
+    _, _, out = relabelled
+    task = get_task(str(out))
+    configs = {name: task.configure(get_algorithm(name).default_config())
+               for name in ("mqn-cqr", "iqn-cqr", "cql")}
+    mqn, iqn, cql = configs["mqn-cqr"], configs["iqn-cqr"], configs["cql"]
+    assert (mqn.penalty, mqn.lagrange_threshold) == ("location", -1.0)
+    mqn.validate()
+    defaults = get_algorithm("mqn-cqr").default_config()
+    assert (iqn.penalty, iqn.lagrange_threshold) == (defaults.penalty, 10.0) == ("cql", 10.0)
+    assert cql == get_algorithm("cql").default_config()
+    for names, threshold in ((["hopper-medium-cvar0.1"], 10.0),
+                             (["hopper-expert-cvar0.1"], -1.0), (["released-code"], -1.0)):
+        config = apply_presets(mqn, names)
+        assert (config.penalty, config.lagrange_threshold) == ("cql", threshold), names
+    assert apply_presets(cql, ["hopper-medium-neutral"]).lagrange_threshold == 10.0
+    builtin = get_task("two-paths").configure(defaults)
+    assert builtin.penalty == "none" and builtin.lagrange_threshold == 10.0

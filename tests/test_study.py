@@ -208,6 +208,32 @@ def test_a_rerun_skips_and_a_study_with_other_settings_is_refused(finished_study
     assert (tmp / "out" / "study.json").read_text() == before
 
 
+def test_a_run_made_before_a_config_field_existed_matches_at_the_field_s_default(
+        finished_study, tmp_path):
+    """A run directory whose config.json lacks a field (added to the code since) is the
+    plan's run while the plan holds the field's default, and refused once it does not."""
+    import shutil
+
+    from mqncqr.compare import status
+
+    tmp, path, _, _ = finished_study
+    out = tmp_path / "out"
+    shutil.copytree(tmp / "out", out)
+    planned = [r for r in plan_study(load_study(path), out, progress=False)
+               if r.label == "mqn-released"][0]
+    record = planned.path / "config.json"
+    saved = json.loads(record.read_text())
+    assert saved["config"].pop("alpha_init") is None  # as if written before the field
+    record.write_text(json.dumps(saved))
+    assert status(planned) == "done"
+    import dataclasses
+
+    changed = dataclasses.replace(planned, config=dataclasses.replace(planned.config,
+                                                                      alpha_init=1.0))
+    with pytest.raises(ValueError, match=r"hyperparameters \(alpha_init\)"):
+        status(changed)
+
+
 def test_a_diverged_cell_is_reported_kept_and_not_retried_while_the_others_finish(
         tmp_path, monkeypatch):
     import mqncqr.compare as compare_module

@@ -113,13 +113,19 @@ def plan_study(study: Study, out, progress: bool = True, only=()) -> list[Planne
 
 
 def _saved_matches(planned: PlannedRun) -> str | None:
-    """None if the run directory was made by this plan, else what differs."""
+    """None if the run directory was made by this plan, else what differs. A config field
+    added since the run was made matches at its default (a new field's default is what the
+    code computed before it)."""
+    from mqncqr.train import read_run_config
+
     saved = read_json(planned.path / "config.json")
     if saved.get("algo") != planned.algo:
         return f"algorithm {saved.get('algo')!r}"
-    if saved.get("config") != json.loads(json.dumps(dataclasses.asdict(planned.config))):
-        differ = sorted(k for k, v in json.loads(json.dumps(dataclasses.asdict(
-            planned.config))).items() if saved.get("config", {}).get(k) != v)
+    _, saved_config, _, _ = read_run_config(planned.path)
+    ours, theirs = (json.loads(json.dumps(dataclasses.asdict(c)))
+                    for c in (planned.config, saved_config))
+    if ours != theirs:
+        differ = sorted(k for k, v in ours.items() if theirs.get(k) != v)
         return f"hyperparameters ({', '.join(differ) or 'fields'})"
     wanted = dataclasses.asdict(planned.run)
     for key in ("dataset", "seed", "dataset_size", "dataset_seed", "eval_every",

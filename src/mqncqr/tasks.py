@@ -19,14 +19,19 @@ class Task:
     max_steps: int
     default_size: int
     reference: tuple | None = None  # (random, expert) returns for normalized scores
-    config_overrides: tuple = ()  # (field, value) defaults for this task, where the config has it
+    # (field, value) defaults for this task, where the config has the field; a third element
+    # (field, value) keeps the default to configs that already hold that value
+    config_overrides: tuple = ()
     run_overrides: tuple = ()  # (field, value) defaults of RunArgs for this task
 
     def configure(self, config):
         """The algorithm config with this task's defaults for the fields it has."""
         fields = {f.name for f in dataclasses.fields(config)}
-        return dataclasses.replace(config, **{k: v for k, v in self.config_overrides
-                                              if k in fields})
+        chosen = {}
+        for name, value, *condition in self.config_overrides:
+            if name in fields and all(getattr(config, k, None) == v for k, v in condition):
+                chosen[name] = value
+        return dataclasses.replace(config, **chosen)
 
 
 def _two_paths(length: int) -> Task:
@@ -173,7 +178,15 @@ def _file_task(spec: str, env_id: str | None, stochastic: str | None,
     # 50 episodes per evaluation during training: the best checkpoint is chosen on a worst-0.1
     # that is a mean of 5 episodes, not the single worst of 10
     return Task(spec, make_dataset, make_env, 1000, size, reference=D4RL_REFERENCE.get(env_id),
-                run_overrides=(("eval_episodes", 50),))
+                config_overrides=FILE_CONFIG, run_overrides=(("eval_episodes", 50),))
+
+
+# An MQN critic on a dataset file takes the `location` penalty under a fixed weight: on
+# stochastic hopper-medium it was the best MQN-CQR measured, where the released `cql` gap
+# spread the quantiles and under the Lagrange rule the policies left the data
+# (docs/stochastic_mujoco.md#the-conservative-penalty)
+FILE_CONFIG = (("penalty", "location", ("critic", "mqn")),
+               ("lagrange_threshold", -1.0, ("critic", "mqn")))
 
 
 def is_builtin(name: str) -> bool:

@@ -122,7 +122,8 @@ class MQNCQRConfig:
     'location' (MQN only): the `cql` gap read on the base value b(s, a) alone, so that it
     shifts every quantile of an action by the same amount and leaves the gaps, the shape of
     the distribution, to quantile regression (the shift c of the paper's eq. 32;
-    docs/stochastic_mujoco.md)."""
+    docs/stochastic_mujoco.md). Tasks set their own: none on the built-in tasks, and for an
+    MQN on a dataset file 'location' under a fixed weight (`tasks.FILE_CONFIG`)."""
     penalty_fraction_per_state: bool = False
     """IQN: draw the penalty's fraction as CODAC does (`distributional/codac.py` of
     JasonMa2016/CODAC): one index per update into the prediction's sorted sets, each state

@@ -2,10 +2,12 @@
 
 * `released`: the authors' MQN (bottom anchor, count weighting, ReLU gaps).
 * `released-code`: everything the released code (`distributional/wcql.py` of
-  Baichenjia/MQN-offline) does differently: its MQN, a soft-updated target policy, clipped
-  CVaR weights, target entropy -3, PyTorch's LayerNorm epsilon 1e-5, log(1 - tanh(u)^2 + 1e-6)
-  in the actor's log-probabilities, and a learned temperature that starts at 1, is stepped
-  first in each update and learns at the actor's rate (`alpha_lr` None: the `actor_lr` of
+  Baichenjia/MQN-offline) does differently: its MQN, its `cql` penalty (on a dataset file
+  too, whose MQN default is `location`; give the per-task preset for its Lagrange
+  threshold), a soft-updated target policy, clipped CVaR weights, target entropy -3,
+  PyTorch's LayerNorm epsilon 1e-5, log(1 - tanh(u)^2 + 1e-6) in the actor's
+  log-probabilities, and a learned temperature that starts at 1, is stepped first in each
+  update and learns at the actor's rate (`alpha_lr` None: the `actor_lr` of
   whichever per-task preset comes with it; a fixed one stays 0.2). One update of it agrees
   with the released code's given the same weights and draws
   (tests/test_released_crosscheck.py, scripts/released_crosscheck.py).
@@ -16,8 +18,8 @@
   preset after it for the weight, threshold, actor rate and learned temperature, as the
   release's `train_offline.py` does.
 * `{env}-{level}-neutral` / `{env}-{level}-cvar0.1`: the per-task settings behind the paper's
-  tables (docs/algorithm.md#per-task-settings-of-the-papers-tables): min_z_weight, Lagrange
-  threshold, actor lr, learned temperature.
+  tables (docs/algorithm.md#per-task-settings-of-the-papers-tables): the released `cql`
+  penalty with its min_z_weight and Lagrange threshold, actor lr, learned temperature.
 * `mujoco-cpu`: the study protocol for MuJoCo dataset files on a 2-core CPU (small widths,
   N = N' = K = 8, 9 penalty actions, 25,000 updates; docs/stochastic_mujoco.md). Shared by
   every algorithm: each takes the fields its config has, and the run settings (steps,
@@ -29,8 +31,9 @@ from __future__ import annotations
 import dataclasses
 
 RELEASED = dict(anchor="bottom", gap_weight="count", nonneg="relu")
-RELEASED_CODE = dict(RELEASED, target_policy=True, released_cvar_clip=True, target_entropy=-3.0,
-                     layer_norm_eps=1e-5, tanh_log_prob_eps=1e-6, alpha_init=1.0,
+RELEASED_CODE = dict(RELEASED, penalty="cql", target_policy=True, released_cvar_clip=True,
+                     target_entropy=-3.0, layer_norm_eps=1e-5, tanh_log_prob_eps=1e-6,
+                     alpha_init=1.0,
                      alpha_lr=None, temperature_first=True)
 
 # (min_z_weight, lagrange threshold (-1 = none), actor lr, learned entropy), released code
@@ -56,8 +59,8 @@ PAPER_TASKS = {
 def _task_presets() -> dict:
     presets = {}
     for (env, level), (weight, threshold, actor_lr, learn_alpha) in PAPER_TASKS.items():
-        base = dict(min_z_weight=weight, lagrange_threshold=threshold, actor_lr=actor_lr,
-                    learn_alpha=learn_alpha)
+        base = dict(penalty="cql", min_z_weight=weight, lagrange_threshold=threshold,
+                    actor_lr=actor_lr, learn_alpha=learn_alpha)
         presets[f"{env}-{level}-neutral"] = dict(base, risk="neutral")
         presets[f"{env}-{level}-cvar0.1"] = dict(base, risk="cvar:0.1")
     return presets
@@ -89,8 +92,9 @@ ORAAC_TASKS = {
         ("hopper", "expert", "cvar:0.1", 0.25, 0.9, 0.05, 128),
         ("walker2d", "medium", "cvar:0.1", 0.25, 0.99, 5e-3, 256),
         ("walker2d", "expert", "cvar:0.1", 0.25, 0.99, 5e-3, 256))}
+TASKS = _task_presets()
 PRESETS = {"released": RELEASED, "released-code": RELEASED_CODE, "cql-released": CQL_RELEASED,
-           **_task_presets(), **ORAAC_TASKS, "mujoco-cpu": MUJOCO_CPU}
+           **TASKS, **ORAAC_TASKS, "mujoco-cpu": MUJOCO_CPU}
 # presets applied to the fields a config has (a protocol for every algorithm), not refused
 SHARED = {"mujoco-cpu"}
 # run settings (RunArgs fields) a preset sets besides the config's: the length of the run
@@ -119,6 +123,8 @@ def apply_presets(config, names) -> object:
             overrides = {k: v for k, v in overrides.items() if k in fields}
         if "risk" not in fields and overrides.get("risk") == "neutral":
             del overrides["risk"]  # a risk-neutral algorithm (cql) takes the rest of the row
+        if name in TASKS and "penalty" not in fields:
+            del overrides["penalty"]  # cql: its CQL(H) gap is the released `cql` one
         unknown = sorted(set(overrides) - fields)
         if unknown:
             raise ValueError(f"preset {name!r} sets {unknown}, which "
