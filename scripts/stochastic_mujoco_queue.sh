@@ -28,7 +28,7 @@ table() {  # cells of the table, one `--only` each
     python scripts/export_study.py runs/stochastic_mujoco "$RESULTS/table"
   done
 }
-penalty() {  # the penalty comparison's cells beyond the table's mqn-cqr (the `cql` gap)
+penalty() {  # the penalty comparison's cells
   for label in "$@"; do
     mqncqr compare --study studies/hopper_medium_penalty.toml \
       --only "hopper-medium/$label" --out runs/penalty --no-progress
@@ -37,8 +37,16 @@ penalty() {  # the penalty comparison's cells beyond the table's mqn-cqr (the `c
 }
 
 table hopper-medium/mqn-cqr hopper-medium/cql hopper-medium/bc
-penalty mqn-cqr-location mqn-cqr-location-fixed
-table hopper-medium/iqn-cqr hopper-medium/oraac hopper-medium/mqn-cqr-released
+# the penalty study's `location` at a fixed weight is the table's mqn-cqr (one configuration)
+mkdir -p runs/penalty/runs/hopper-medium
+for seed in 0 1 2; do
+  [ -e runs/penalty/runs/hopper-medium/mqn-cqr-location-fixed-seed$seed ] || cp -r \
+    runs/stochastic_mujoco/runs/hopper-medium/mqn-cqr-seed$seed \
+    runs/penalty/runs/hopper-medium/mqn-cqr-location-fixed-seed$seed
+done
+penalty mqn-cqr-cql mqn-cqr-location mqn-cqr-location-fixed
+table hopper-medium/iqn-cqr hopper-medium/oraac hopper-medium/cql-released \
+  hopper-medium/mqn-cqr-released
 penalty mqn-cqr-none mqn-cqr-paper
 
 python scripts/make_datasets.py --no-progress  # the other datasets
