@@ -420,8 +420,8 @@ def test_tanh_gaussian_log_prob_with_eps_is_the_released_formula():
 
 def test_layer_norm_eps_reaches_every_layer_norm_of_a_critic(mqn_params):
     """Critic(layer_norm_eps=...) sets the epsilon of the trunk's, the base's and the penalty
-    column's (`ColumnByRows`) LayerNorms: at a large epsilon each matches a NumPy LayerNorm
-    with it, where the default differs."""
+    column's LayerNorms: at a large epsilon each matches a NumPy LayerNorm with it, where the
+    default differs."""
     eps = 0.5
     params = jax.tree.map(lambda p: p[0], mqn_params)
     critic = _critic(kind="mqn", layer_norm_eps=eps)
@@ -446,12 +446,12 @@ def test_layer_norm_eps_reaches_every_layer_norm_of_a_critic(mqn_params):
         got = np.asarray(net.module.apply(params, obs, act, method=lambda m, o, a: (
             m.QuantileTrunk_0.state_action_features(o, a))))
         assert np.allclose(got, psi, rtol=1e-5, atol=1e-5) == (eps_used == eps)
-    y = rng.standard_normal((4, params["params"]["QuantileTrunk_0"]["LayerNorm_2"][
-        "scale"].shape[0])).astype(np.float32)
-    by_rows = critic._column_parts().by_rows
-    assert by_rows.epsilon == eps
-    column = critic.module.apply(params, y, method=lambda m, y: m.column(y))
-    np.testing.assert_allclose(by_rows.forward(params, y)[0], column, rtol=1e-5, atol=1e-6)
+        trunk = p["QuantileTrunk_0"]
+        y = rng.standard_normal((4, trunk["LayerNorm_2"]["scale"].shape[0])).astype(np.float32)
+        raw = dense(np.maximum(layer_norm(y, trunk["LayerNorm_2"], eps), 0), trunk["Dense_3"])
+        got = np.asarray(net.module.apply(params, y, method=lambda m, y: m.column(y)))
+        column = np.log1p(np.exp(raw[:, 0]))  # the default critic's softplus gaps
+        assert np.allclose(got, column, rtol=1e-5, atol=1e-6) == (eps_used == eps)
 
 
 @pytest.mark.parametrize("num", [None, 7])
@@ -629,68 +629,6 @@ def test_read_index_reduced_equals_reducing_the_whole_set(mqn_params, iqn_params
     np.testing.assert_allclose(v_red, v_whole, rtol=1e-5, atol=1e-5)
     for a, b in zip(jax.tree.leaves(g_whole), jax.tree.leaves(g_red), strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(a).max()))
-
-
-@pytest.mark.parametrize("nonneg", ["relu", "softplus", None])
-@settings(max_examples=4, deadline=None)
-@given(seed=SEEDS, rows=st.sampled_from([(5,), (2, 3)]), shift=st.floats(-2.0, 2.0))
-def test_column_by_rows_equals_the_module_column_and_its_autodiff(mqn_params, iqn_params,
-                                                                   nonneg, seed, rows, shift):
-    """ColumnByRows (the penalty loop's column with its backward from row statistics) gives
-    the module's own column, and autodiff's gradients of it in the parameters and in the
-    third layer's output, for each non-negativity and an IQN (none); parameters the column
-    does not read get exact zeros."""
-    params = jax.tree.map(lambda p: p[0], iqn_params if nonneg is None else mqn_params)
-    module = _critic(kind="iqn" if nonneg is None else "mqn", nonneg=nonneg or "relu").module
-    rng = np.random.default_rng(seed)
-    hidden = params["params"]["QuantileTrunk_0"]["LayerNorm_2"]["scale"].shape[0]
-    y = (2.0 * rng.standard_normal(rows + (hidden,)) + shift).astype(np.float32)
-    cotangent = rng.standard_normal(rows).astype(np.float32)
-
-    def column(p, y):
-        return module.apply(p, y, method=lambda m, y: m.column(y))
-
-    by_rows = networks.ColumnByRows(nonneg)
-    value, stats = by_rows.forward(params, y)
-    assert value.shape == rows and stats.shape == rows + (5,)
-    np.testing.assert_allclose(value, column(params, y), rtol=1e-5, atol=1e-6)
-    g_params, g_y = jax.vjp(column, params, y)[1](cotangent)
-    h_params, h_y = by_rows.backward(params, y, stats, cotangent)
-    np.testing.assert_allclose(h_y, g_y, rtol=1e-4, atol=1e-5 * max(1.0, np.abs(g_y).max()))
-    assert jax.tree.structure(h_params) == jax.tree.structure(g_params)
-    for a, b in zip(jax.tree.leaves(g_params), jax.tree.leaves(h_params), strict=True):
-        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * max(1.0, np.abs(a).max()))
-    untouched = [leaf for path, leaf in jax.tree_util.tree_leaves_with_path(h_params)
-                 if not any(getattr(k, "key", None) in ("LayerNorm_2", "Dense_3") for k in path)]
-    assert untouched and all(not np.any(leaf) for leaf in untouched)
-
-
-def test_read_index_reduced_backward_from_row_stats_equals_autodiffs(mqn_params, monkeypatch):
-    """The penalty loop's column back-propagated from row statistics (the default) or by
-    autodiff of its recomputed forward (networks.COLUMN_BACKWARD): the same value and
-    gradients, and only the default keeps the [N, b, M, 5] statistics in the program."""
-    kind = ("mqn", "bottom", "count", "relu")  # the released critic, the `cql` penalty's
-    rng = np.random.default_rng(17)
-    obs = rng.standard_normal((4, OBS)).astype(np.float32)
-    act = rng.uniform(-1, 1, (4, 3, ACT)).astype(np.float32)
-    log_q = rng.normal(size=(4, 3)).astype(np.float32)
-    tau = np.sort(rng.uniform(0.01, 0.99, (4, 1, 8)), axis=-1).astype(np.float32)
-    critic = _critic(kind=kind[0], anchor=kind[1], gap_weight=kind[2], nonneg=kind[3])
-
-    def run(mode):
-        monkeypatch.setattr(networks, "COLUMN_BACKWARD", mode)
-        read = lambda p: jnp.sum(jnp.sin(critic.read_index_reduced(  # noqa: E731
-            p, obs, act, tau, 6, _logsumexp_per_state, log_q, 2)) * jnp.arange(1.0, 3.0))
-        return jax.value_and_grad(read)(mqn_params), str(jax.make_jaxpr(jax.grad(read))(
-            mqn_params))
-
-    (value, grads), jaxpr = run("row-stats")
-    (value_auto, grads_auto), jaxpr_auto = run("autodiff")
-    np.testing.assert_allclose(value, value_auto, rtol=1e-5, atol=1e-5)
-    for a, b in zip(jax.tree.leaves(grads_auto), jax.tree.leaves(grads), strict=True):
-        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * max(1.0, np.abs(a).max()))
-    stats = "f32[8,2,3,5]"  # [N, b, M, 5]: 2 states per block
-    assert stats in jaxpr and stats not in jaxpr_auto
 
 
 @pytest.mark.parametrize("shared", [False, True])

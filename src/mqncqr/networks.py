@@ -28,14 +28,8 @@ MATMUL_DTYPES = ("float32", "bfloat16")
 # instead of several, which spares XLA's CPU backend a transposing copy of the output
 # gradient per matmul (docs/performance.md#matmul-layouts-the-fraction-embedding-bf16).
 
-# How `Critic.read_index_reduced` back-propagates each fraction's column (the third layer's
-# LayerNorm, ReLU, 256 -> 1 output and non-negativity): "row-stats" keeps five numbers per
-# row from the forward loop, and the backward is elementwise work and column sums, with no
-# recomputed forward (`ColumnByRows`, docs/performance.md#the-penalty-read-one-fraction-at-a-time);
-# "autodiff" recomputes the column's forward and lets JAX differentiate it
-COLUMN_BACKWARD = "row-stats"
 # the critics' LayerNorm epsilon by default (flax's; the released PyTorch code's is 1e-5: the
-# field `layer_norm_eps`), which `ColumnByRows` reproduces by hand
+# field `layer_norm_eps`)
 LAYER_NORM_EPSILON = 1e-6
 
 
@@ -570,9 +564,7 @@ class Critic:
         and back-propagates them while they are still in cache: 3 matmul passes per visited
         fraction instead of the 4 of :func:`weighted_column_sum`, and none of the blocks'
         residuals are kept for a later backward pass
-        (docs/performance.md#the-penalty-read-one-fraction-at-a-time). Each
-        fraction's column is back-propagated from five numbers per row that the forward loop
-        keeps beside the outputs (:class:`ColumnByRows`, `COLUMN_BACKWARD`).
+        (docs/performance.md#the-penalty-read-one-fraction-at-a-time).
         """
         weights = jax.lax.stop_gradient(self.offset_weights(tau, index))  # [B|1, 1, N]
         parts = self._column_parts(reduce, blocks)
@@ -590,9 +582,7 @@ class Critic:
             mix=lambda p, s, t: module.apply(
                 p, s, t, method=lambda m, s, t: m.QuantileTrunk_0.mix_at(s, t)),
             column=lambda p, y: module.apply(p, y, method=lambda m, y: m.column(y)),
-            reduce=reduce, blocks=blocks, hidden=self.hidden,
-            by_rows=ColumnByRows(self.nonneg if self.kind == "mqn" else None, self.layer_norm_eps)
-            if COLUMN_BACKWARD == "row-stats" else None)
+            reduce=reduce, blocks=blocks, hidden=self.hidden)
 
 
 def window_sizes(n: int) -> list[int]:
@@ -688,70 +678,6 @@ weighted_column_sum.defvjp(_column_sum_fwd, _column_sum_bwd)
 
 
 @dataclasses.dataclass(frozen=True)
-class ColumnByRows:
-    """One trunk's column (LayerNorm_2, ReLU, Dense_3, then `nonneg`: "relu", "softplus" or
-    None for an IQN) with a backward pass from per-row statistics.
-
-    Each row's column is one number, so the two row means its LayerNorm backward needs,
-    S1 = mean(v) and S2 = mean(v n) with v = mask * w * gamma (n the normalised row, mask
-    where the ReLU passes, w the output kernel), do not depend on the incoming gradient: the
-    forward pass returns them with the mean, 1/std and the output's slope, and the backward
-    pass is elementwise work plus two column sums, instead of autodiff's recomputed forward
-    and its reductions over the hidden axis.
-    """
-
-    nonneg: str | None
-    epsilon: float = LAYER_NORM_EPSILON  # of LayerNorm_2, the critic's `layer_norm_eps`
-
-    @staticmethod
-    def _leaves(params):  # -> gamma [H], beta [H], w [H], b []
-        trunk = params["params"]["QuantileTrunk_0"]
-        norm, out = trunk["LayerNorm_2"], trunk["Dense_3"]
-        return norm["scale"], norm["bias"], out["kernel"][:, 0], out["bias"][0]
-
-    def forward(self, params, y):  # y [..., H] -> column [...], row statistics [..., 5]
-        gamma, beta, w, b = self._leaves(params)
-        mu = jnp.mean(y, axis=-1)  # [...]
-        var = jnp.maximum(0.0, jnp.mean(y * y, axis=-1) - mu * mu)  # flax's fast variance
-        rstd = jax.lax.rsqrt(var + self.epsilon)
-        n = (y - mu[..., None]) * rstd[..., None]  # [..., H]
-        a = n * gamma + beta
-        mask = a > 0
-        raw = jnp.sum(jnp.where(mask, a, 0.0) * w, axis=-1) + b  # [...]
-        v = jnp.where(mask, w * gamma, 0.0)  # [..., H]
-        s1, s2 = jnp.mean(v, axis=-1), jnp.mean(v * n, axis=-1)
-        if self.nonneg == "relu":
-            column, slope = jnp.maximum(raw, 0.0), (raw > 0).astype(raw.dtype)
-        elif self.nonneg == "softplus":
-            column, slope = jax.nn.softplus(raw), jax.nn.sigmoid(raw)
-        elif self.nonneg is None:
-            column, slope = raw, jnp.ones_like(raw)
-        else:
-            raise ValueError(f"unknown nonneg {self.nonneg!r}; choose one of {NONNEGS}")
-        return column, jnp.stack([mu, rstd, s1, s2, slope], axis=-1)
-
-    def backward(self, params, y, stats, cotangent):
-        """(gradient in params, gradient in y [..., H]) of sum(cotangent * column)."""
-        gamma, beta, w, _ = self._leaves(params)
-        mu, rstd, s1, s2, slope = (stats[..., i] for i in range(5))  # [...] each
-        g = cotangent * slope  # d raw [...]
-        n = (y - mu[..., None]) * rstd[..., None]  # [..., H]
-        mask = n * gamma + beta > 0
-        g_masked = jnp.where(mask, g[..., None], 0.0)  # [..., H]
-        rows = tuple(range(y.ndim - 1))
-        p, q = jnp.sum(g_masked * n, axis=rows), jnp.sum(g_masked, axis=rows)  # [H]
-        d_y = (g * rstd)[..., None] * (jnp.where(mask, w * gamma, 0.0) - s1[..., None]
-                                       - n * s2[..., None])
-        grads = jax.tree.map(jnp.zeros_like, params)
-        trunk = dict(grads["params"]["QuantileTrunk_0"])
-        trunk["LayerNorm_2"] = {"scale": w * p, "bias": w * q}
-        trunk["Dense_3"] = {"kernel": (gamma * p + beta * q)[:, None],
-                            "bias": jnp.sum(g)[None]}
-        grads = {**grads, "params": {**grads["params"], "QuantileTrunk_0": trunk}}
-        return grads, d_y
-
-
-@dataclasses.dataclass(frozen=True)
 class _ColumnParts:
     """The stages of one critic's penalty read (static arguments of `_reduced_read`)."""
 
@@ -762,7 +688,6 @@ class _ColumnParts:
     reduce: object  # (z [b, M], data) -> scalar, or None (`read_index`)
     blocks: int
     hidden: int
-    by_rows: ColumnByRows | None = None  # the column with its backward from row statistics
 
     def column_at(self, params, psi, tau_j):  # mix and column: one fraction's column [b, M]
         return self.column(params, self.mix(params, psi, tau_j))
@@ -818,27 +743,21 @@ def _reduced_read_with_gradient(parts: _ColumnParts, params, obs, act, tau, weig
     xs, unpack = _state_blocks(parts, obs, act, tau, weights, data)
     first, last = _loop_range(weights)
     zeros = jax.tree.map(jnp.zeros_like, params)
-    by_rows = parts.by_rows
 
     def block(carry, xs):
-        outputs, stats, grads, total = carry
+        outputs, grads, total = carry
         o, a, d, t, w = unpack(xs)  # [b, M, S], [b, M, A], ...
         psi, psi_vjp = jax.vjp(lambda p: parts.features(p, o, a), params)  # [b, M, H]
 
         def forward(state):  # one visited fraction: keep its third-layer output
-            j, z, outputs, stats = state
+            j, z, outputs = state
             y = jnp.broadcast_to(parts.mix(params, psi, jnp.take(t, j, axis=-1)), psi.shape)
             outputs = jax.lax.dynamic_update_index_in_dim(outputs, y, j, 0)
-            if by_rows is None:
-                column = parts.column(params, y)
-            else:  # and its row statistics
-                column, row_stats = by_rows.forward(params, y)  # [b, M], [b, M, 5]
-                stats = jax.lax.dynamic_update_index_in_dim(stats, row_stats, j, 0)
-            return j + 1, z + jnp.take(w, j, axis=-1) * column, outputs, stats
+            return j + 1, z + jnp.take(w, j, axis=-1) * parts.column(params, y), outputs
 
-        _, z, outputs, stats = jax.lax.while_loop(
+        _, z, outputs = jax.lax.while_loop(
             lambda state: state[0] <= last, forward,
-            (first, jnp.zeros((b, m), psi.dtype), outputs, stats))
+            (first, jnp.zeros((b, m), psi.dtype), outputs))
         g_base = zeros
         if parts.base is not None:
             base, base_vjp = jax.vjp(lambda p: parts.base(p, o, a), params)  # [b, M]
@@ -852,11 +771,7 @@ def _reduced_read_with_gradient(parts: _ColumnParts, params, obs, act, tau, weig
             j, g, g_psi = state
             w_j, t_j = jnp.take(w, j, axis=-1), jnp.take(t, j, axis=-1)
             y = jax.lax.dynamic_index_in_dim(outputs, j, 0, keepdims=False)
-            if by_rows is None:
-                g_column, g_y = jax.vjp(parts.column, params, y)[1](w_j * dz)
-            else:
-                row_stats = jax.lax.dynamic_index_in_dim(stats, j, 0, keepdims=False)
-                g_column, g_y = by_rows.backward(params, y, row_stats, w_j * dz)
+            g_column, g_y = jax.vjp(parts.column, params, y)[1](w_j * dz)
             g_mix, g_s = jax.vjp(lambda p, s: parts.mix(p, s, t_j), params, psi)[1](g_y)
             return j + 1, jax.tree.map(lambda *x: x[0] + x[1] + x[2], g, g_column, g_mix), \
                 g_psi + g_s
@@ -865,13 +780,10 @@ def _reduced_read_with_gradient(parts: _ColumnParts, params, obs, act, tau, weig
                                          (first, zeros, jnp.zeros_like(psi)))
         (g_features,) = psi_vjp(g_psi)
         grads = jax.tree.map(lambda *x: x[0] + x[1] + x[2] + x[3], grads, g, g_base, g_features)
-        return (outputs, stats, grads, total + value), None
+        return (outputs, grads, total + value), None
 
     outputs = jnp.zeros((tau.shape[-1], b, m, parts.hidden), obs.dtype)  # [N, b, M, H]
-    width = 0 if by_rows is None else 5
-    stats = jnp.zeros((tau.shape[-1], b, m, width), obs.dtype)  # [N, b, M, 5]
-    (_, _, grads, total), _ = jax.lax.scan(
-        block, (outputs, stats, zeros, jnp.zeros((), obs.dtype)), xs)
+    (_, grads, total), _ = jax.lax.scan(block, (outputs, zeros, jnp.zeros((), obs.dtype)), xs)
     return total, grads
 
 
