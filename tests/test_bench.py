@@ -44,10 +44,13 @@ def test_bench_case_row_has_the_spec7_keys_and_counts_seed_updates():
 def test_every_case_builds_a_valid_config():
     from mqncqr.algos import get_algorithm
 
-    assert set(bench.DEFAULT_CASES) | set(bench.TOO_LARGE_FOR_CPU) | set(
+    assert set(bench.ALL_CASES) | set(bench.TOO_LARGE_FOR_CPU) | set(
         bench.RUN_ALONE) == set(bench.CASES)
     assert all(bench.CASES[name].batch_devices == 8 for name in bench.RUN_ALONE)
-    assert max(bench.CASES[name].batch_devices for name in bench.DEFAULT_CASES) <= 4
+    assert max(bench.CASES[name].batch_devices for name in bench.ALL_CASES) <= 4
+    # the headline cases (`mqncqr bench` alone): one device each, from --all's list
+    assert set(bench.HEADLINE_CASES) <= set(bench.ALL_CASES)
+    assert all(bench.CASES[name].batch_devices == 1 for name in bench.HEADLINE_CASES)
     for name in bench.CASES:
         case = bench.CASES[name]
         config = get_algorithm(case.algo).default_config()

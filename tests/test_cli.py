@@ -142,6 +142,7 @@ def test_a_diverging_run_stops_with_one_line_that_says_what_is_kept(tmp_path, ca
     (["train", "--penalty", "paper", "--penalty-chunks", "2"], "has none to chunk"),
     (["train", "--resume", "--out", "x", "--steps", "0"], "--steps must be positive"),
     (["bench", "--cases"], "at least one case"),
+    (["bench", "--all", "--cases", "sac"], "--all and --cases"),
     (["bench", "--cases", "sac", "--json", "/nonexistent/dir/b.json"], "not a writable"),
     (["train", "--dataset"], "argument --dataset: expected one argument"),  # first pass too
     (["train", "--dataset", "two-paths-03"], "dataset 'two-paths-03': write it 'two-paths-3'"),

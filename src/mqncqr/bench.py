@@ -123,13 +123,16 @@ for _name in ("mqn-cqr-cql-bf16", "mqn-cqr-cql-fast-bf16", "mqn-cqr-paper-bf16")
     for _devices in (2, 8):
         CASES[f"{_name}-{_devices}dev"] = dataclasses.replace(CASES[_name],
                                                               batch_devices=_devices)
-# what `mqncqr bench` runs without --cases: everything that fits a 24 GiB, 2-core machine,
-# except the -8dev cases: naming one makes JAX create 8 CPU devices for the whole bench,
-# which slow its 1-device cases (docs/performance.md#the-default---batch-devices-auto), so
-# they are run on their own
+# what `mqncqr bench --all` runs: everything that fits a 24 GiB, 2-core machine, except the
+# -8dev cases: naming one makes JAX create 8 CPU devices for the whole bench, which slow its
+# 1-device cases (docs/performance.md#the-default---batch-devices-auto), so they are run on
+# their own
 TOO_LARGE_FOR_CPU = ("mqn-cqr-cql-5seeds", "mqn-cqr-cql-whole-set-5seeds")
 RUN_ALONE = tuple(n for n in CASES if n.endswith("-8dev"))
-DEFAULT_CASES = tuple(n for n in CASES if n not in TOO_LARGE_FOR_CPU + RUN_ALONE)
+ALL_CASES = tuple(n for n in CASES if n not in TOO_LARGE_FOR_CPU + RUN_ALONE)
+# what `mqncqr bench` runs without --cases, in a few minutes: the released code's update,
+# the default MQN-CQR's, the paper's penalty, and SAC
+HEADLINE_CASES = ("mqn-cqr-cql", "mqn-cqr-cql-fast", "mqn-cqr-paper", "sac")
 
 
 def matmul_ceiling(size: int = 2048, repeats: int = 5, rounds: int = 3,

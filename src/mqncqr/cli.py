@@ -356,15 +356,22 @@ def cmd_bench(argv: list[str]) -> int:
     parser = _Parser(prog="mqncqr bench",
                                      description="Throughput of the training step.")
     parser.add_argument("--json", help="also write the results to this JSON file")
-    parser.add_argument("--cases", nargs="*", default=list(bench.DEFAULT_CASES),
-                        help=f"cases to run, from {', '.join(bench.CASES)} (default: all "
-                        f"but {' and '.join(bench.TOO_LARGE_FOR_CPU)}, which need "
-                        "tens of GB, and the -8dev cases, best run on their own: their 8 "
-                        "CPU devices slow the 1-device cases)")
+    parser.add_argument("--cases", nargs="*", default=None,
+                        help=f"cases to run, from {', '.join(bench.CASES)} (default: "
+                        f"the headline cases {', '.join(bench.HEADLINE_CASES)})")
+    parser.add_argument("--all", action="store_true",
+                        help=f"every case but {' and '.join(bench.TOO_LARGE_FOR_CPU)}, which "
+                        "need tens of GB, and the -8dev cases, best run on their own (their "
+                        "8 CPU devices slow the 1-device cases)")
     parser.add_argument("--scan-steps", type=int, default=None,
                         help="updates per compiled call (default: each case's own)")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per case")
     args = parser.parse_args(argv)
+    if args.all and args.cases is not None:
+        raise CliError("--all and --cases: give one")
+    named = args.cases is not None
+    if not named:
+        args.cases = list(bench.ALL_CASES if args.all else bench.HEADLINE_CASES)
     unknown = [c for c in args.cases if c not in bench.CASES]
     if unknown:
         raise CliError(f"unknown bench case(s) {unknown}; choose from {list(bench.CASES)}")
@@ -379,10 +386,10 @@ def cmd_bench(argv: list[str]) -> int:
     request_cpu_devices(max(bench.CASES[name].batch_devices for name in args.cases))
     have = len(jax.devices())
     split = [c for c in args.cases if bench.CASES[c].batch_devices > have]
-    if split and args.cases != list(bench.DEFAULT_CASES):  # named by the user
+    if split and named:
         raise CliError(f"case(s) {split} split the batch across more devices than the "
                        f"{have} {jax.default_backend()} device(s) JAX has")
-    if split:  # the default list on an accelerator: the -2dev cases are for CPUs
+    if split:  # the --all list on an accelerator: the -2dev cases are for CPUs
         print(f"skipping {', '.join(split)}: more devices than the {have} "
               f"{jax.default_backend()} device(s) here")
         args.cases = [c for c in args.cases if c not in split]
