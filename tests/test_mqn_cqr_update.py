@@ -448,36 +448,6 @@ def test_gap_weight_in_loss_is_the_slope_of_the_conservative_term(overrides, log
         assert change == pytest.approx(weight * step.sum(), rel=1e-4)
 
 
-@pytest.mark.parametrize("overrides", [dict(), RELEASED])
-def test_chunked_recomputed_penalty_equals_the_direct_one(overrides):
-    """penalty_chunks evaluates the sampled actions in recomputed chunks: same values and
-    same gradients as one evaluation of all of them."""
-    state = _initial_state("mqn")
-    rng = np.random.default_rng(11)
-    obs = jnp.asarray(rng.standard_normal((BATCH, OBS_DIM)), jnp.float32)
-    ood = jnp.asarray(rng.uniform(-1, 1, (BATCH, 6, ACT_DIM)), jnp.float32)
-    results = []
-    for chunks in (1, 3):
-        config = _config(**overrides, penalty_chunks=chunks, penalty_by_fraction=False)
-        pred = mqn_cqr.sample_fractions(config.fraction_scheme, jax.random.PRNGKey(0), BATCH,
-                                        config.n_quantiles)
-        fractions, index = mqn_cqr.penalty_fraction(config, jax.random.PRNGKey(1), pred,
-                                                    ood.shape[:2])
-
-        def total(params, config=config, fractions=fractions, index=index):
-            z = mqn_cqr.penalty_values(config, config.critic_net, params, obs, ood, fractions,
-                                       index)
-            return jnp.sum(jnp.sin(z)), z
-
-        (_, z), grads = jax.jit(jax.value_and_grad(total, has_aux=True))(state.critic_params)
-        results.append((np.asarray(z), _leaves(grads)))
-    (z1, g1), (z3, g3) = results
-    assert z1.shape == (2, BATCH, 6)
-    np.testing.assert_allclose(z3, z1, rtol=1e-5, atol=1e-6)
-    for a, b in zip(g1, g3, strict=True):  # a leaf's small entries are sums that cancel
-        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6 * max(1.0, np.abs(a).max()))
-
-
 def _penalty_reading(config, state, obs, ood):
     """Values and critic gradients of the penalty's Z under `config`."""
     pred = mqn_cqr.sample_fractions(config.fraction_scheme, jax.random.PRNGKey(0), BATCH,

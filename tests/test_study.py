@@ -232,6 +232,14 @@ def test_a_run_made_before_a_config_field_existed_matches_at_the_field_s_default
                                                                       alpha_init=1.0))
     with pytest.raises(ValueError, match=r"hyperparameters \(alpha_init\)"):
         status(changed)
+    # a field the code retired (it changed memory only) is read past; an unknown one is not
+    saved["config"]["penalty_chunks"] = 3
+    record.write_text(json.dumps(saved))
+    assert status(planned) == "done"
+    saved["config"]["penalty_chunkz"] = 3
+    record.write_text(json.dumps(saved))
+    with pytest.raises(ValueError, match="malformed.*penalty_chunkz"):
+        status(planned)
 
 
 def test_a_diverged_cell_is_reported_kept_and_not_retried_while_the_others_finish(

@@ -31,8 +31,7 @@ def _full_set_config(config):
     sees whole (a loop body is counted once by XLA, a while loop's trip count by nobody)."""
     if not hasattr(config, "penalty_by_fraction"):
         return config
-    return dataclasses.replace(config, penalty_chunks=1, penalty_by_fraction=False,
-                               critic_batch_blocks=1)
+    return dataclasses.replace(config, penalty_by_fraction=False, critic_batch_blocks=1)
 
 
 def penalty_column_flops(config) -> float:

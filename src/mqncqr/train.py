@@ -856,7 +856,7 @@ def _configuration_of(saved: dict, source: str):
         algo = get_algorithm(saved["algo"])
         fields = {f.name: f for f in dataclasses.fields(algo.config_cls)}
         values = {k: tuple(v) if isinstance(v, list) and k in fields else v
-                  for k, v in saved["config"].items()}
+                  for k, v in saved["config"].items() if k not in algo.retired_fields}
         config = algo.config_cls(**values)
         run = saved.get("run", {})
         run = RunArgs(**{**run, "preset": tuple(run.get("preset", ())),

@@ -31,6 +31,9 @@ class Algorithm:
     # compile options for its block of updates, where they were measured to pay (None:
     # XLA's defaults everywhere)
     cpu_compiler_options: Callable | None = None
+    # config fields of older versions that changed only speed or memory: a saved config.json
+    # that has them is read without them
+    retired_fields: frozenset = frozenset()
 
     def default_config(self):
         return self.config_cls(**dict(self.defaults))
@@ -71,12 +74,13 @@ ALGORITHMS = {
         "mqn-cqr", mqn_cqr.MQNCQRConfig, mqn_cqr.init, mqn_cqr.update, mqn_cqr.act,
         mqn_cqr.quantiles, description="monotonic quantile critic + conservative QR + risk actor",
         split_batch=SPLIT_MQN_CQR, cpu_compiler_options=_mqn_cqr_cpu_options,
+        retired_fields=mqn_cqr.RETIRED_FIELDS,
     ),
     "iqn-cqr": Algorithm(
         "iqn-cqr", mqn_cqr.MQNCQRConfig, mqn_cqr.init, mqn_cqr.update, mqn_cqr.act,
         mqn_cqr.quantiles, defaults=(("critic", "iqn"),),
         description="the same update with an ordinary IQN critic (CODAC; Fig. 7 ablation)",
-        split_batch=SPLIT_MQN_CQR,
+        split_batch=SPLIT_MQN_CQR, retired_fields=mqn_cqr.RETIRED_FIELDS,
     ),
     "cql": Algorithm(
         "cql", cql.CQLConfig, cql.init, cql.update, common.deterministic_action,

@@ -53,6 +53,10 @@ from mqncqr.validation import FieldError, check_fields
 PENALTIES = ("cql", "paper", "none", "location")
 
 
+# fields of older versions that changed speed or memory only (`Algorithm.retired_fields`)
+RETIRED_FIELDS = frozenset({"penalty_chunks"})
+
+
 @dataclasses.dataclass(frozen=True)
 class MQNCQRConfig:
     """Every hyperparameter of MQN-CQR. Defaults: the paper's with the project's default MQN."""
@@ -198,9 +202,6 @@ class MQNCQRConfig:
     together while its activations are in cache (`blocks.block_sum`); the TD target is read
     in blocks. The same numbers as the whole batch (tests/test_mqn_cqr_update.py), with a
     smaller peak of memory (docs/performance.md#block-sums)."""
-    penalty_chunks: int = 1
-    """Evaluate the penalty's sampled actions in this many chunks, recomputed in the backward
-    pass (must divide 3 x num_penalty_actions for `cql`): same math, far less memory."""
     matmul_dtype: str = "float32"
     """Critic hidden-layer matmuls: 'float32', or 'bfloat16' inputs with fp32 accumulation
     and fp32 results (parameters, losses and optimiser stay fp32)."""
@@ -215,7 +216,7 @@ class MQNCQRConfig:
                 raise FieldError(name, getattr(self, name), f"is not one of {allowed}")
         check_fields(self, counts=("hidden", "embed_dim", "actor_hidden", "n_quantiles",
                                    "n_target_quantiles", "n_risk_quantiles", "batch_size",
-                                   "num_penalty_actions", "grid_size", "penalty_chunks",
+                                   "num_penalty_actions", "grid_size",
                                    "penalty_batch_blocks", "critic_batch_blocks"),
                      positive=("critic_lr", "actor_lr", "lagrange_lr", "gap_scale", "kappa",
                                "alpha", "layer_norm_eps")
@@ -229,13 +230,6 @@ class MQNCQRConfig:
         if self.penalty == "location" and self.critic != "mqn":
             raise FieldError("penalty", self.penalty, "needs critic='mqn' (its base value b(s, "
                              "a) is what it moves; an IQN critic has none)")
-        actions = 3 * self.num_penalty_actions
-        if self.penalty_chunks > 1 and (self.penalty != "cql" or actions % self.penalty_chunks):
-            raise FieldError("penalty_chunks", self.penalty_chunks,
-                             f"must divide the cql penalty's 3 x num_penalty_actions = "
-                             f"{actions} sampled actions"
-                             + ("" if self.penalty == "cql" else
-                                f" (penalty={self.penalty!r} has none to chunk)"))
 
     @property
     def critic_net(self) -> Critic:
@@ -351,10 +345,7 @@ def penalty_values(config: MQNCQRConfig, critic: Critic, params, obs, ood_action
 
     The penalty is where the update's activations are largest ([E, B, M, N, H] under
     `count`). An index of a full set is read one fraction at a time when
-    `penalty_by_fraction` is on (:meth:`Critic.read_index`). Otherwise `penalty_chunks` > 1
-    evaluates the M actions in that many chunks, each recomputed in the backward pass
-    instead of stored: the same values and gradients with a fraction of the memory, for one
-    more forward pass of the penalty.
+    `penalty_by_fraction` is on (:meth:`Critic.read_index`).
     """
     batch, m = ood_action.shape[:2]
     if by_fraction := _by_fraction_reading(config, critic, fractions, index, batch, m):
@@ -365,16 +356,7 @@ def penalty_values(config: MQNCQRConfig, critic: Critic, params, obs, ood_action
             params, xs[0][:, None, :], xs[1], tau if shared else xs[2], index),
             blocked)  # [blocks, E, B/blocks, M]
         return merge_blocks(jnp.moveaxis(values, 0, 1), axis=1)  # [E, B, M]
-
-    def read(action):  # [B, m, A] -> [E, B, m]
-        return critic.quantiles(params, obs[:, None, :], action, fractions)[..., index]
-
-    chunks = config.penalty_chunks
-    if chunks <= 1 or m % chunks:
-        return read(ood_action)
-    split = jnp.moveaxis(ood_action.reshape(batch, chunks, m // chunks, -1), 1, 0)
-    values = jax.lax.map(jax.checkpoint(read), split)  # [chunks, E, B, m / chunks]
-    return jnp.moveaxis(values, 0, 2).reshape(values.shape[1], batch, m)
+    return critic.quantiles(params, obs[:, None, :], ood_action, fractions)[..., index]
 
 
 def penalty_gaps(config: MQNCQRConfig, critic: Critic, params, obs, ood_action, ood_logq,
