@@ -344,3 +344,17 @@ def test_an_mqn_on_a_file_defaults_to_the_location_penalty_under_a_fixed_weight(
     assert apply_presets(cql, ["hopper-medium-neutral"]).lagrange_threshold == 10.0
     builtin = get_task("two-paths").configure(defaults)
     assert builtin.penalty == "none" and builtin.lagrange_threshold == 10.0
+
+
+def test_train_help_shows_the_file_default_of_the_critic_asked_for(relabelled, capsys):
+    """`train --dataset FILE` shows the MQN's `location` default; with `--critic iqn` the
+    IQN's own (`cql`), so that the flag alone never meets a penalty its critic cannot take."""
+    _, _, out = relabelled
+    shown = {}
+    for extra in ([], ["--critic", "iqn"]):
+        with pytest.raises(SystemExit) as done:
+            main(["train", "--dataset", str(out), *extra, "--help"])
+        assert done.value.code == 0
+        shown[bool(extra)] = capsys.readouterr().out
+    assert "(default: location)" in shown[False] and "(default: location)" not in shown[True]
+    assert "(default: cql)" in shown[True]

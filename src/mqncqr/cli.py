@@ -133,6 +133,7 @@ def cmd_train(argv: list[str]) -> int:
     pre.add_argument("--env", default=None)
     pre.add_argument("--stochastic", default=None)
     pre.add_argument("--config", default=None)
+    pre.add_argument("--critic", default=None)  # a task's defaults may depend on it
     known, _ = pre.parse_known_args(argv)
     if known.config:  # a saved configuration: its values are the defaults the flags override
         algo, config, run_defaults = _saved_configuration(known.config, argv, known)
@@ -141,7 +142,10 @@ def cmd_train(argv: list[str]) -> int:
     else:
         algo = get_algorithm(known.algo)
         task = get_task(known.dataset, known.env, known.stochastic)
-        config = apply_presets(task.configure(algo.default_config()), known.preset)
+        config = algo.default_config()
+        if known.critic is not None and hasattr(config, "critic"):
+            config = dataclasses.replace(config, critic=known.critic)
+        config = apply_presets(task.configure(config), known.preset)
         if "--risk" not in argv and hasattr(config, "risk") and not any(
                 "risk" in PRESETS.get(name, {}) for name in known.preset):
             config = dataclasses.replace(config, risk="cvar:0.1")  # the front door: risk-averse
