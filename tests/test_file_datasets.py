@@ -342,6 +342,8 @@ def test_an_mqn_on_a_file_defaults_to_the_location_penalty_under_a_fixed_weight(
         config = apply_presets(mqn, names)
         assert (config.penalty, config.lagrange_threshold) == ("cql", threshold), names
     assert apply_presets(cql, ["hopper-medium-neutral"]).lagrange_threshold == 10.0
+    # the run's own critic comes first (`train --critic`, a study entry's `set`)
+    assert get_task(str(out)).configure(defaults, "iqn").penalty == "cql"
     builtin = get_task("two-paths").configure(defaults)
     assert builtin.penalty == "none" and builtin.lagrange_threshold == 10.0
 

@@ -142,10 +142,8 @@ def cmd_train(argv: list[str]) -> int:
     else:
         algo = get_algorithm(known.algo)
         task = get_task(known.dataset, known.env, known.stochastic)
-        config = algo.default_config()
-        if known.critic is not None and hasattr(config, "critic"):
-            config = dataclasses.replace(config, critic=known.critic)
-        config = apply_presets(task.configure(config), known.preset)
+        config = apply_presets(task.configure(algo.default_config(), known.critic),
+                               known.preset)
         if "--risk" not in argv and hasattr(config, "risk") and not any(
                 "risk" in PRESETS.get(name, {}) for name in known.preset):
             config = dataclasses.replace(config, risk="cvar:0.1")  # the front door: risk-averse

@@ -81,7 +81,7 @@ def plan_study(study: Study, out, progress: bool = True, only=()) -> list[Planne
                                             and f"{spec.name}/{entry.label}" not in only):
                 continue
             algo = get_algorithm(entry.algo)
-            config = task.configure(algo.default_config())
+            config = task.configure(algo.default_config(), dict(entry.overrides).get("critic"))
             presets = entry_presets(entry, spec)
             if hasattr(config, "risk") and not any("risk" in PRESETS.get(p, {})
                                                    for p in presets):
@@ -456,7 +456,7 @@ def study_runs(study: Study, out: Path, planned: list[PlannedRun]) -> list[Plann
     by_path = {p.path: p for p in planned}
     found = []
     for spec in study.datasets:
-        for entry in study.entries:
+        for entry in [e for e in study.entries if e.runs_on(spec)]:
             for seed in study.seeds:
                 path = Path(out) / "runs" / (spec.name or "") / f"{entry.label}-seed{seed}"
                 if path in by_path:

@@ -24,9 +24,12 @@ class Task:
     config_overrides: tuple = ()
     run_overrides: tuple = ()  # (field, value) defaults of RunArgs for this task
 
-    def configure(self, config):
-        """The algorithm config with this task's defaults for the fields it has."""
+    def configure(self, config, critic: str | None = None):
+        """The algorithm config with this task's defaults for the fields it has; `critic`:
+        the run's own choice of critic, set first, since a default may depend on it."""
         fields = {f.name for f in dataclasses.fields(config)}
+        if critic is not None and "critic" in fields:
+            config = dataclasses.replace(config, critic=critic)
         chosen = {}
         for name, value, *condition in self.config_overrides:
             if name in fields and all(getattr(config, k, None) == v for k, v in condition):
