@@ -6,15 +6,15 @@ once per value of the field, then alternates their calls (value A, value B, valu
 on the same data and keys (`bench.paired_ms`), so that the machine's slow and fast moments
 fall on every value alike, and reports the median call of each.
 
-    python scripts/bench_ab.py --case mqn-cqr-paper --field critic_batch_blocks --values 1 8 \\
-        --calls 8 --json docs/results/ab_critic_batch_blocks_mqn_cqr_paper.json
+    python scripts/bench_ab.py --case mqn-cqr-cql --field execution --values plain cpu \\
+        --calls 8 --json docs/results/ab_execution_mqn_cqr_cql.json
     python scripts/bench_ab.py --case mqn-cqr-paper --field batch_devices --values 1 2
 
 A field `module.NAME` is a constant of `mqncqr.module` instead, set while its value's program
 is traced and compiled (`--patch module.NAME=VALUE` sets one for every value's program):
 
-    python scripts/bench_ab.py --case mqn-cqr-paper-8dev --field networks.BLOCK_MIN_ROWS \
-        --values 512 256 --patch networks.BLOCK_MIN_ELEMENTS=1
+    python scripts/bench_ab.py --case mqn-cqr-paper-8dev --field fast.reads.BLOCK_MIN_ROWS \
+        --values 512 256 --patch fast.reads.BLOCK_MIN_ELEMENTS=1
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ def _parse(value: str):
 
 
 def program(case: bench.Case):
-    """A case's compiled block of updates and its arguments, as `mqncqr bench` runs it:
+    """A case's compiled chunk of updates and its arguments, as `mqncqr bench` runs it:
     (compiled, args, updates per call; seed-updates for a vmapped case)."""
     algo, config, state, data = bench.setup(case)
     seeds = case.seeds if case.seeds > 1 else None
@@ -131,7 +131,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--case", required=True, choices=list(bench.CASES))
     parser.add_argument("--field", required=True, help="a field of the case's config, "
-                        "batch_devices, or a module constant (networks.BLOCK_MIN_ROWS)")
+                        "batch_devices, or a module constant (fast.reads.BLOCK_MIN_ROWS)")
     parser.add_argument("--patch", nargs="*", default=[], metavar="MODULE.NAME=JSON",
                         help="module constants set for every value's program")
     parser.add_argument("--values", required=True, nargs="+", type=_parse,

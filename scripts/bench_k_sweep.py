@@ -2,7 +2,7 @@
 
 Every call of the compiled block pays fixed costs: the dispatch, and the CPU runtime's large
 temporary buffers, which it maps anew on every call and the kernel then faults in page by
-page (counted here as minor page faults per call). A block of K updates pays them once, so
+page (counted here as minor page faults per call). A chunk of K updates pays them once, so
 a small K understates what training at the trainer's K = 250 gets. The programs for every
 K are compiled first and timed in alternation (`bench.paired_ms`).
 

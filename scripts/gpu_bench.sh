@@ -24,6 +24,6 @@ python -c "import jax, mqncqr; print(jax.devices())" | tee "$out/devices.txt"
 # 100 updates per timed call, as training's K = 250 would see them (at GPU speeds a call's
 # fixed costs weigh more than on the CPU, docs/performance.md#fixed-costs-of-a-call)
 python -m mqncqr bench --scan-steps 100 --repeats 5 --json "$out/bench_gpu.json" --cases \
-  mqn-cqr-cql mqn-cqr-cql-whole-set mqn-cqr-cql-fast mqn-cqr-cql-fast-whole-set \
-  mqn-cqr-cql-5seeds mqn-cqr-cql-whole-set-5seeds mqn-cqr-paper sac mqn-cqr-cql-bf16 \
+  mqn-cqr-cql mqn-cqr-cql-plain mqn-cqr-cql-fast mqn-cqr-cql-fast-plain \
+  mqn-cqr-cql-5seeds mqn-cqr-cql-plain-5seeds mqn-cqr-paper sac mqn-cqr-cql-bf16 \
   mqn-cqr-paper-5seeds 2>&1 | tee "$out/bench_gpu.log"

@@ -1,6 +1,6 @@
 """Paired A/B of XLA compile options on a `mqncqr bench` case, in one process.
 
-Each arm compiles the case's block of updates with the library's own options
+Each arm compiles the case's chunk of updates with the library's own options
 (`train.compiler_options`) updated by one JSON object of XLA debug options, passed to that
 compile only (`jax.jit(compiler_options=...)`), so the arms run side by side on the same data
 and keys (`bench_ab.paired_updates`), unlike `env_ab.py`'s XLA_FLAGS in fresh processes.

@@ -1,8 +1,8 @@
 """Where the time of the *fused* update goes: a profiler trace of `mqncqr bench`'s program.
 
-`scripts/profile_update.py` compiles each pass on its own; inside the fused update XLA runs
-independent passes side by side on the cores, so the parts do not add up to the whole. This
-script traces the very program `mqncqr bench` times (K updates in one `lax.scan`) with
+Inside the fused update XLA runs independent passes side by side on the cores, so passes
+compiled alone would not add up to the whole. This script traces the very program
+`mqncqr bench` times (K updates in one `lax.scan`) with
 `jax.profiler` and reads the trace back (`jax.profiler.ProfileData`, `mqncqr.trace_reading`):
 
 * the time of every executed XLA op, summed per pass of the update (the named scopes
@@ -130,7 +130,7 @@ def main():
     parser.add_argument("--json", help="write the trace summary here")
     parser.add_argument("--patch", nargs="*", default=[], metavar="MODULE.NAME=JSON",
                         help="module constants set while the program is traced "
-                        "(networks.BLOCK_MIN_ROWS=1)")
+                        "(fast.reads.BLOCK_MIN_ROWS=1)")
     args = parser.parse_args()
     patches = parse_patches(parser, args.patch)
     with constants(patches):

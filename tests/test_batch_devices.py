@@ -16,9 +16,11 @@ import pytest
 from conftest import assert_one_line_error, run_cli
 from test_workflow import TINY, TINY_FLAGS, leaves
 
-from mqncqr import cost, networks
+from mqncqr import fast
 from mqncqr import train as train_module
 from mqncqr.algos import get_algorithm
+from mqncqr.fast import cost, reads
+from mqncqr.fast import cpu as fast_cpu
 from mqncqr.tasks import get_task
 from mqncqr.train import (
     RunArgs,
@@ -59,12 +61,10 @@ def _train_chunks(algo_name: str, overrides: dict, devices: int, seeds: int | No
 MQN_CQL = dict(TINY, penalty="cql")
 CASES = {
     # the by-fraction penalty loop, its blocks and the blocked prediction and actor
-    "mqn-cqr-cql-blocked": ("mqn-cqr", dict(MQN_CQL, critic_batch_blocks=4,
-                                            penalty_batch_blocks=4), None),
+    "mqn-cqr-cql-blocked": ("mqn-cqr", MQN_CQL, None),
     # the released MQN's paper penalty read in the prediction's own blocked pass
     "mqn-cqr-paper-blocked": ("mqn-cqr", dict(TINY, penalty="paper", anchor="bottom",
-                                              gap_weight="count", nonneg="relu",
-                                              critic_batch_blocks=4), None),
+                                              gap_weight="count", nonneg="relu"), None),
     "mqn-cqr-cql-two-seeds": ("mqn-cqr", MQN_CQL, 2),
     "cql": ("cql", dict(hidden=16, actor_hidden=16, batch_size=32, num_penalty_actions=2),
             None),
@@ -82,8 +82,11 @@ SPLITS += [("mqn-cqr-paper-blocked", 8)]
 def test_a_batch_split_across_devices_gives_the_one_device_updates(name, devices, monkeypatch):
     if devices > len(jax.devices()):
         pytest.skip(f"{devices} devices: run in a process of its own (the next test)")
-    monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)  # blocks of the tiny batch: 4 of 8
-    monkeypatch.setattr(networks, "BLOCK_MIN_ELEMENTS", 1)
+    monkeypatch.setattr(reads, "BLOCK_MIN_ROWS", 1)  # blocks of the tiny batch: 4 of 8
+    monkeypatch.setattr(reads, "BLOCK_MIN_ELEMENTS", 1)
+    if name.endswith("-blocked"):  # `auto`'s plan with at most 4 blocks of the batch
+        monkeypatch.setattr(fast, "CPU", dataclasses.replace(
+            fast.CPU, critic_batch_blocks=4, penalty_batch_blocks=4))
     algo_name, overrides, seeds = CASES[name]
     one_state, one_metrics, _, one_text = _train_chunks(algo_name, overrides, 1, seeds)
     split_state, split_metrics, chunk, split_text = _train_chunks(
@@ -244,7 +247,7 @@ def test_cli_auto_records_what_it_chose(tmp_path, capsys, monkeypatch):
     from mqncqr import algos
 
     # one device, no `cql` penalty (two-paths' default): YNNPACK's dots only, recorded
-    assert saved["jax"]["compiler_options"] == summary["compiler_options"] == algos.YNN_DOTS_ONLY
+    assert saved["jax"]["compiler_options"] == summary["compiler_options"] == fast_cpu.YNN_DOTS_ONLY
 
     lowered = dataclasses.replace(algos.ALGORITHMS["mqn-cqr"], split_batch=((0.0, 2), (0.0, 4)))
     monkeypatch.setitem(algos.ALGORITHMS, "mqn-cqr", lowered)
@@ -262,25 +265,25 @@ def test_cpu_compiler_options_where_measured_and_only_what_xla_accepts(monkeypat
     mqn = algos.get_algorithm("mqn-cqr")
     small = get_task("pointmass").configure(mqn.default_config())  # penalty none, 0.4 GFLOP
     assert small.penalty == "none"
-    assert train_module.update_gflop(mqn, small, 4, 2) < algos.YNN_DOTS_ONLY_BELOW_GFLOP
+    assert train_module.update_gflop(mqn, small, 4, 2) < fast_cpu.YNN_DOTS_ONLY_BELOW_GFLOP
 
     def options(config, devices=1, algo=mqn):
         return train_module.compiler_options(algo, config, devices, 4, 2)
 
-    assert options(small) == algos.YNN_DOTS_ONLY
-    assert options(dataclasses.replace(small, penalty="paper")) == algos.YNN_DOTS_ONLY
+    assert options(small) == fast_cpu.YNN_DOTS_ONLY
+    assert options(dataclasses.replace(small, penalty="paper")) == fast_cpu.YNN_DOTS_ONLY
     assert options(dataclasses.replace(small, penalty="cql")) == {}  # the by-fraction loop
     assert options(small, devices=4) == {}
     hopper = dataclasses.replace(mqn.default_config(), penalty="paper")  # 20+ GFLOP
-    assert train_module.update_gflop(mqn, hopper, 4, 2) > algos.YNN_DOTS_ONLY_BELOW_GFLOP
+    assert train_module.update_gflop(mqn, hopper, 4, 2) > fast_cpu.YNN_DOTS_ONLY_BELOW_GFLOP
     assert options(hopper) == {}
     for name in ("iqn-cqr", "cql", "oraac", "bc"):  # not measured: XLA's defaults
         algo = algos.get_algorithm(name)
         assert options(get_task("pointmass").configure(algo.default_config()), algo=algo) == {}
     cql = algos.get_algorithm("cql")
     sac = dataclasses.replace(cql.default_config(), cql_penalty=False, q_layers=2)  # 0.6 GFLOP
-    assert train_module.update_gflop(cql, sac, 11, 3) < algos.YNN_DOTS_ONLY_BELOW_GFLOP
-    assert options(sac, algo=cql) == algos.YNN_DOTS_ONLY
+    assert train_module.update_gflop(cql, sac, 11, 3) < fast_cpu.YNN_DOTS_ONLY_BELOW_GFLOP
+    assert options(sac, algo=cql) == fast_cpu.YNN_DOTS_ONLY
     assert options(sac, devices=2, algo=cql) == {}
     assert options(dataclasses.replace(sac, hidden=1024), algo=cql) == {}  # 8x the FLOP
     unknown = dataclasses.replace(mqn, cpu_compiler_options=lambda c, d, g: {
@@ -302,7 +305,7 @@ def test_the_compiler_options_reach_the_compiled_block():
     data = random_data(64, 3, 2)
     texts = {}
     with optimised_compiles():
-        for label, options in (("default", {}), ("dots only", algos.YNN_DOTS_ONLY)):
+        for label, options in (("default", {}), ("dots only", fast_cpu.YNN_DOTS_ONLY)):
             chunk = train_module.make_train_chunk(mqn, config, 1, options=options)
             texts[label] = chunk.lower(state, data, jax.random.PRNGKey(1)).compile().as_text()
     # YNNPACK takes the reductions (LayerNorm statistics) into its fusions by default

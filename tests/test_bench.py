@@ -11,8 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mqncqr import bench, cost
+from mqncqr import bench
 from mqncqr.algos import get_algorithm
+from mqncqr.fast import CPU, PLAIN, cost, reads
+from mqncqr.fast import mqn_cqr as fast_mqn_cqr
 
 
 def test_update_flops_counts_one_update_exactly():
@@ -84,30 +86,28 @@ def test_by_fraction_flops_matches_the_third_layer_of_the_full_set_program():
     from mqncqr.fractions import sample_fractions
 
     config = mqn_cqr.MQNCQRConfig(**dict(bench.RELEASED_MQN), hidden=128, embed_dim=8,
-                                  n_quantiles=8, batch_size=8, num_penalty_actions=2,
-                                  penalty_by_fraction=False)
+                                  n_quantiles=8, batch_size=8, num_penalty_actions=2)
     critic = config.critic_net
     params = critic.init(jax.random.PRNGKey(0), 3, 2)
     obs, ood = jnp.ones((8, 3)), jnp.zeros((8, 6, 2))
     pred = sample_fractions("iqn", jax.random.PRNGKey(1), 8, 8)
     fractions, index = mqn_cqr.penalty_fraction(config, jax.random.PRNGKey(2), pred, (8, 6))
-    grad = jax.grad(lambda p: jnp.sum(mqn_cqr.penalty_values(
-        config, critic, p, obs, ood, fractions, index)))
+    grad = jax.grad(lambda p: jnp.sum(critic.quantiles(
+        p, obs[:, None, :], ood, fractions)[..., index]))
     analysis = jax.jit(grad).lower(params).cost_analysis()
     analysis = analysis[0] if isinstance(analysis, list | tuple) else analysis
     column = 2 * 2 * 8 * 6 * 128**2  # what by_fraction_flops charges per fraction
     assert 3 * 8 * column <= analysis["flops"] <= 1.5 * 3 * 8 * column
-    on = dataclasses.replace(config, penalty_by_fraction=True)
-    assert cost.by_fraction_flops(config) == 0.0
-    assert cost.by_fraction_flops(on) == column * 3 * (4.5 - 8)
-    width = dataclasses.replace(on, anchor="median", gap_weight="width", grid_size=8)
+    assert cost.by_fraction_flops(config, PLAIN) == 0.0
+    assert cost.by_fraction_flops(config) == column * 3 * (4.5 - 8)  # `auto` counts as `cpu`
+    width = dataclasses.replace(config, anchor="median", gap_weight="width", grid_size=8)
     assert cost.by_fraction_flops(width) == 0.0
-    assert cost.by_fraction_flops(dataclasses.replace(on, anchor="median")) is None
+    assert cost.by_fraction_flops(dataclasses.replace(config, anchor="median")) is None
     # the `paper` penalty under `count` is read in the prediction's pass: no loop to count
-    paper = dataclasses.replace(on, penalty="paper")
+    paper = dataclasses.replace(config, penalty="paper")
     assert cost.by_fraction_flops(paper) == 0.0
-    looped = dataclasses.replace(paper, penalty_in_prediction=False)
-    assert cost.by_fraction_flops(looped) == column / 6 * 3 * (4.5 - 8)  # 1 action, not 6
+    looped = dataclasses.replace(CPU, penalty_in_prediction=False)
+    assert cost.by_fraction_flops(paper, looped) == column / 6 * 3 * (4.5 - 8)  # 1 action
 
 
 @pytest.mark.parametrize("devices,group", [(1, 32), (8, 4)])
@@ -133,6 +133,7 @@ def test_window_flops_follow_the_binomial_law_of_the_cells_below_eta(devices, gr
     assert estimate == pytest.approx(per_fraction * (mean_size - k), rel=0.02)
     for spec in ("neutral", "cvar:0.5"):
         assert cost.window_flops(dataclasses.replace(config, risk=spec), devices) == 0.0
+    assert cost.window_flops(config, devices, plan=PLAIN) == 0.0
 
 
 def test_window_flops_charge_what_xla_counts_per_fraction_of_the_actor_s_pass():
@@ -145,8 +146,8 @@ def test_window_flops_charge_what_xla_counts_per_fraction_of_the_actor_s_pass():
     critic = config.critic_net
     params = critic.init(jax.random.PRNGKey(0), 3, 2)
     fractions = sample_fractions("iqn", jax.random.PRNGKey(1), 8, 8)
-    grad = jax.grad(lambda a: jnp.sum(critic.weighted_sum(params, jnp.ones((8, 3)), a, fractions,
-                                                          fractions.weights)))
+    grad = jax.grad(lambda a: jnp.sum(critic.quantiles(params, jnp.ones((8, 3)), a, fractions)
+                                      * fractions.weights))
     analysis = jax.jit(grad).lower(jnp.zeros((8, 2))).cost_analysis()
     analysis = analysis[0] if isinstance(analysis, list | tuple) else analysis
     per_fraction = 2.0 * 2 * 8 * (2 * 256**2 + 64 * 256)
@@ -168,9 +169,11 @@ def test_penalty_window_flops_follow_the_uniform_index():
     assert cost.penalty_window_fraction_flops(config) == per_fraction
     estimate = cost.penalty_window_flops(config, draws=4096)
     assert estimate == pytest.approx(per_fraction * (mean_size - n), rel=0.03)
-    for off in (dict(penalty_window=False), dict(penalty="cql"), dict(penalty_in_prediction=False),
-                dict(gap_weight="width")):
+    for off in (dict(penalty="cql"), dict(gap_weight="width")):
         assert cost.penalty_window_flops(dataclasses.replace(config, **off)) == 0.0
+    for off in (dict(penalty_window=False), dict(penalty_in_prediction=False)):
+        plan = dataclasses.replace(CPU, **off)
+        assert cost.penalty_window_flops(config, plan=plan) == 0.0
     median = cost.penalty_window_flops(dataclasses.replace(config, anchor="median"), draws=256)
     assert per_fraction * (4 - n) <= median < 0
 
@@ -192,8 +195,8 @@ def test_penalty_window_flops_charge_what_xla_counts_per_fraction_of_the_window(
     c = critic.offset_weights(tau, 3)
 
     def flops(size):
-        grad = jax.grad(lambda p: sum(jnp.sum(z) for z in critic.quantiles_and_read(
-            p, obs, act, others, tau, c, 0, size)))
+        grad = jax.grad(lambda p: sum(jnp.sum(z) for z in reads.quantiles_and_read(
+            critic, p, obs, act, others, tau, c, 0, size)))
         analysis = jax.jit(grad).lower(params).cost_analysis()
         return (analysis[0] if isinstance(analysis, list | tuple) else analysis)["flops"]
 
@@ -216,8 +219,8 @@ def test_the_by_fraction_gaps_run_three_third_layer_passes_per_fraction():
     obs, ood, log_q = jnp.ones((8, 3)), jnp.zeros((8, 6, 2)), jnp.zeros((8, 6))
     pred = sample_fractions("iqn", jax.random.PRNGKey(1), 8, 4)
     fractions, index = mqn_cqr.penalty_fraction(config, jax.random.PRNGKey(2), pred, (8, 6))
-    grad = jax.grad(lambda p: jnp.sum(mqn_cqr.penalty_gaps(
-        config, critic, p, obs, ood, log_q, fractions, index, jnp.zeros((2, 8, 4)))))
+    grad = jax.grad(lambda p: jnp.sum(fast_mqn_cqr.penalty_ood_terms(
+        config, CPU, critic, p, obs, ood, log_q, fractions, index)))
     analysis = jax.jit(grad).lower(params).compile().cost_analysis()
     analysis = analysis[0] if isinstance(analysis, list | tuple) else analysis
     column = 2 * 2 * 8 * 6 * 512**2

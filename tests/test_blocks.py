@@ -10,7 +10,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mqncqr.blocks import (
+from mqncqr.fast.blocks import (
     block_sum,
     merge_blocks,
     split_blocks,

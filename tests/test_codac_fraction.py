@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mqncqr.algos import mqn_cqr
-from mqncqr.algos.mqn_cqr import MQNCQRConfig
+from mqncqr.algos.mqn_cqr import Batch, MQNCQRConfig
 from mqncqr.fractions import iqn_fractions
 
 OBS, ACT, BATCH, N, M = 3, 2, 16, 8, 6
@@ -89,8 +89,9 @@ def test_the_gap_with_per_state_fractions_matches_numpy(seed):
     @jax.jit
     def gaps(params, fractions):
         z_data = critic.quantiles(params, obs, act, pred)  # [E, B, N]
-        return mqn_cqr.penalty_gaps(CODAC, critic, params, obs, ood, logq, fractions, index,
-                                    z_data)
+        batch = Batch(obs=obs, actions=act, rewards=None, next_obs=None, dones=None)
+        return mqn_cqr.penalty_gaps(CODAC, critic, params, batch, z_data,
+                                    (ood, logq, fractions, index))
 
     got = np.asarray(gaps(params, fractions))
     tau_c = np.asarray(fractions.tau, np.float64)[:, 0, 0]  # [B]

@@ -13,6 +13,7 @@ from mqncqr.cli import main
 from mqncqr.collect.pipeline import choose_levels, collect
 from mqncqr.collect.sac import SACConfig, train_sac
 from mqncqr.data.formats import load_hdf5, read_hdf5_arrays
+from mqncqr.fast import cpu as fast_cpu
 
 TINY = SACConfig(env_id="Hopper-v5", train_steps=1200, start_steps=400, eval_every=400,
                  checkpoint_every=400, hidden=32, batch_size=64, eval_episodes=1)
@@ -210,12 +211,12 @@ def test_the_sac_trainer_compiles_with_the_offline_trainers_cpu_options():
 
     algo = algos.get_algorithm("cql")
     config = dataclasses.replace(algo.default_config(), cql_penalty=False, q_layers=2)
-    assert compiler_options(algo, config, 1, 11, 3) == algos.YNN_DOTS_ONLY
+    assert compiler_options(algo, config, 1, 11, 3) == fast_cpu.YNN_DOTS_ONLY
     state = cql.init(config, 11, 3, jax.random.PRNGKey(0))
     data = random_data(1000, 11, 3)
     fusions = {}
     with optimised_compiles():
-        for label, options in (("default", {}), ("dots only", algos.YNN_DOTS_ONLY)):
+        for label, options in (("default", {}), ("dots only", fast_cpu.YNN_DOTS_ONLY)):
             block = collect_sac._update_block(config, 2, options)
             text = block.lower(state, data, 1000, jax.random.PRNGKey(1)).compile().as_text()
             fusions[label] = text.count("__ynn_fusion")

@@ -12,12 +12,20 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mqncqr.algos import mqn_cqr
-from mqncqr.algos.mqn_cqr import MQNCQRConfig
+from mqncqr.algos.mqn_cqr import Batch, MQNCQRConfig
 from mqncqr.fractions import fixed_fractions
 from mqncqr.networks import Critic
 from mqncqr.validation import FieldError
 
 OBS, ACT, HIDDEN = 4, 2, 16
+LOCATION = MQNCQRConfig(penalty="location")
+
+
+def location_gaps(critic, params, obs, act, ood, logq):
+    """`mqn_cqr.penalty_gaps` of the `location` penalty (it reads no Z of the data)."""
+    batch = Batch(obs=obs, actions=act, rewards=None, next_obs=None, dones=None)
+    return mqn_cqr.penalty_gaps(LOCATION, critic, params, batch, jnp.zeros((2, 1, 1)),
+                                (ood, logq, None, None))
 
 
 def numpy_base(p, obs, act, eps=1e-6):
@@ -47,7 +55,7 @@ def test_location_gap_equals_numpy_cql_gap_of_the_base_values(seed, anchor):
     critic = Critic("mqn", HIDDEN, 8, anchor=anchor)
     params = critic.init(jax.random.PRNGKey(seed % 1000), OBS, ACT)
     obs, act, ood, logq = _inputs(seed)
-    got = np.asarray(mqn_cqr.location_gaps(critic, params, jnp.asarray(obs), jnp.asarray(act),
+    got = np.asarray(location_gaps(critic, params, jnp.asarray(obs), jnp.asarray(act),
                                            jnp.asarray(ood), jnp.asarray(logq)))
     for k in range(2):
         p = jax.tree.map(lambda x, k=k: np.asarray(x[k], np.float64), params)["params"]
@@ -57,7 +65,7 @@ def test_location_gap_equals_numpy_cql_gap_of_the_base_values(seed, anchor):
 
 
 CRITIC = Critic("mqn", HIDDEN, 8)
-GRADIENT = jax.jit(jax.grad(lambda p, *xs: jnp.sum(mqn_cqr.location_gaps(CRITIC, p, *xs))))
+GRADIENT = jax.jit(jax.grad(lambda p, *xs: jnp.sum(location_gaps(CRITIC, p, *xs))))
 QUANTILES = jax.jit(lambda p, obs, act: CRITIC.quantiles(p, obs, act,
                                                          fixed_fractions(obs.shape[0], 32)))
 

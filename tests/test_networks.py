@@ -23,6 +23,8 @@ from scipy.stats import norm
 
 from mqncqr import networks
 from mqncqr.diagnostics import crossing_ratio
+from mqncqr.fast import reads
+from mqncqr.fast.reads import weighted_column_sum
 from mqncqr.fractions import Fractions, fixed_fractions, sample_fractions, scale_fractions
 from mqncqr.networks import (
     ANCHORS,
@@ -33,7 +35,6 @@ from mqncqr.networks import (
     mqn_offsets,
     tanh_gaussian_log_prob,
     tanh_gaussian_sample,
-    weighted_column_sum,
 )
 
 B, N = 32, 32
@@ -515,7 +516,7 @@ def test_a_shared_penalty_fraction_embedded_once_equals_one_per_input(mqn_params
 
 
 # ---------------------------------------------------------------------------------------------
-# 8. reading one index of a full set one fraction at a time (Critic.read_index)
+# 8. reading one index of a full set one fraction at a time (fast.reads.read_index)
 # ---------------------------------------------------------------------------------------------
 
 # the IQN, both anchors under `count` (the loop skips fractions) and under `width` (it does
@@ -531,7 +532,7 @@ def _read_both_ways(kind, params, obs, act, tau, index):
     critic = _critic(kind=kind[0], anchor=kind[1], gap_weight=kind[2], nonneg=kind[3])
     whole = lambda p: critic.quantiles(p, obs, act, Fractions(tau, jnp.ones_like(tau), True))[  # noqa: E731
         ..., index]
-    by_fraction = lambda p: critic.read_index(p, obs, act, tau, index)  # noqa: E731
+    by_fraction = lambda p: reads.read_index(critic, p, obs, act, tau, index)  # noqa: E731
     out = []
     for read in (whole, by_fraction):
         loss = lambda p, read=read: (jnp.sum(jnp.sin(read(p))), read(p))  # noqa: E731
@@ -574,7 +575,7 @@ def test_read_index_never_visits_fractions_past_the_bottom_anchors_index(mqn_par
     kind = ("mqn", "bottom", "count", "relu")
     (z_whole, _), _ = _read_both_ways(kind, mqn_params, obs, act, tau, index)
     critic = _critic(anchor="bottom", gap_weight="count", nonneg="relu")
-    z = critic.read_index(mqn_params, obs, act, poisoned, index)
+    z = reads.read_index(critic, mqn_params, obs, act, poisoned, index)
     np.testing.assert_allclose(z, z_whole, rtol=1e-5, atol=1e-5)
 
 
@@ -594,8 +595,8 @@ def _reduced_both_ways(kind, blocks, plain_sum, params, obs, act, tau, index, lo
                                                                 True))[..., index]
         return jax.vmap(lambda ze: reduce(ze, log_q))(z)
 
-    reduced = lambda p: critic.read_index_reduced(  # noqa: E731
-        p, obs, act, tau, index, reduce, log_q, blocks)
+    reduced = lambda p: reads.read_index_reduced(  # noqa: E731
+        critic, p, obs, act, tau, index, reduce, log_q, blocks)
     out = []
     for read in (whole, reduced):
         loss = lambda p, read=read: (jnp.sum(jnp.sin(read(p)) * jnp.arange(1.0, 3.0)),  # noqa: E731
@@ -643,8 +644,8 @@ def test_read_index_reduced_without_a_gradient_gives_the_same_value(mqn_params, 
     log_q = rng.normal(size=(4, 3)).astype(np.float32)
     tau = np.sort(rng.uniform(0.01, 0.99, (1 if shared else 4, 1, 8)), axis=-1).astype(
         np.float32)
-    value = jax.jit(lambda p: critic.read_index_reduced(
-        p, obs, act, tau, 5, _logsumexp_per_state, log_q, 2))(mqn_params)
+    value = jax.jit(lambda p: reads.read_index_reduced(
+        critic, p, obs, act, tau, 5, _logsumexp_per_state, log_q, 2))(mqn_params)
     (v_whole, _), (v_differentiated, _) = _reduced_both_ways(kind, 2, False, mqn_params, obs,
                                                              act, tau, 5, log_q)
     np.testing.assert_allclose(value, v_whole, rtol=1e-5, atol=1e-5)
@@ -667,8 +668,8 @@ def test_read_index_reduced_under_a_vmap_equals_each_lane_alone(mqn_params):
     index = np.array([1, 6, 3])
 
     def lane(p, o, a, t, k, q):  # -> ([E], gradient)
-        f = lambda p: jnp.sum(jnp.sin(critic.read_index_reduced(  # noqa: E731
-            p, o, a, t, k, _logsumexp_per_state, q, 2)))
+        f = lambda p: jnp.sum(jnp.sin(reads.read_index_reduced(  # noqa: E731
+            critic, p, o, a, t, k, _logsumexp_per_state, q, 2)))
         return jax.value_and_grad(f)(p)
 
     together = jax.jit(jax.vmap(lane))(params, obs, act, tau, index, log_q)
@@ -706,7 +707,7 @@ def _weighted_sums(kind, params, obs, act, tau, weights):
     critic = _critic(kind=kind[0], anchor=kind[1], gap_weight=kind[2], nonneg=kind[3])
     fractions = Fractions(tau, jnp.ones_like(tau), True)
     whole = lambda p, a: jnp.sum(critic.quantiles(p, obs, a, fractions) * weights, -1)  # noqa: E731
-    window = lambda p, a: critic.weighted_sum(p, obs, a, fractions, weights,  # noqa: E731
+    window = lambda p, a: reads.weighted_sum(critic, p, obs, a, fractions, weights,  # noqa: E731
                                               window=True)
     # a linear loss with a different cotangent per value: a nonlinear one (a sine of values
     # near 50 under `width`) would turn the two float32 roundings of the value into
@@ -783,8 +784,8 @@ def test_weighted_sum_under_a_vmap_equals_each_lane_alone(mqn_params):
         weights[lane, :, :cells] = 1.0 / cells
 
     def lane(o, a, t, w):
-        f = lambda a: jnp.sum(critic.weighted_sum(  # noqa: E731
-            mqn_params, o, a, Fractions(t, jnp.ones_like(t), True), w, window=True)
+        f = lambda a: jnp.sum(reads.weighted_sum(  # noqa: E731
+            critic, mqn_params, o, a, Fractions(t, jnp.ones_like(t), True), w, window=True)
             * jnp.arange(1.0, 1.0 + o.shape[0]))
         return jax.value_and_grad(f)(a)
 
@@ -804,7 +805,7 @@ def _quantiles_and_reads(kind, params, obs, act, others, tau, size, index):
     `quantiles_and_read` through a window of `size`."""
     critic = _critic(kind=kind[0], anchor=kind[1], gap_weight=kind[2], nonneg=kind[3])
     c = critic.offset_weights(tau, index)
-    first, _ = networks.read_window(c, [size])
+    first, _ = reads.read_window(c, [size])
 
     def whole(p, a, o):
         actions = jnp.concatenate([a[:, None, :], o], axis=1)  # [B, 1 + M, A]
@@ -812,8 +813,8 @@ def _quantiles_and_reads(kind, params, obs, act, others, tau, size, index):
             tau[:, None, :], jnp.ones_like(tau[:, None, :]), True))  # [E, B, 1 + M, N]
         return z[:, :, 0], z[:, :, 1:, index]
 
-    window = lambda p, a, o: critic.quantiles_and_read(  # noqa: E731
-        p, obs, a, o, tau, c, first, size)
+    window = lambda p, a, o: reads.quantiles_and_read(  # noqa: E731
+        critic, p, obs, a, o, tau, c, first, size)
     out = []
     for read in (whole, window):
         def loss(p, a, o, read=read):  # linear, a cotangent per value (see _weighted_sums)
@@ -844,8 +845,8 @@ def test_quantiles_and_read_equal_the_quantiles_of_every_action(mqn_params, iqn_
     others = rng.uniform(-1, 1, (5, m, ACT)).astype(np.float32)
     tau = np.sort(rng.uniform(0.01, 0.99, (5, n)), axis=-1).astype(np.float32)
     critic = _critic(kind=kind[0], anchor=kind[1], gap_weight=kind[2], nonneg=kind[3])
-    first, last = networks._column_range(critic.offset_weights(tau, index))
-    size = data.draw(st.sampled_from([s for s in networks.read_window_sizes(n)
+    first, last = reads._column_range(critic.offset_weights(tau, index))
+    size = data.draw(st.sampled_from([s for s in reads.read_window_sizes(n)
                                       if s >= int(last) - int(first) + 1]))
     ((z_ref, r_ref), g_ref), ((z, r), g) = _quantiles_and_reads(kind, params, obs, act, others,
                                                                 tau, size, index)
@@ -875,9 +876,9 @@ def test_quantiles_and_read_evaluate_the_others_only_inside_their_window(mqn_par
     critic = _critic(anchor="bottom", gap_weight="count", nonneg="relu")
     tau = jnp.sort(jax.random.uniform(jax.random.PRNGKey(0), (5, 16)), axis=-1)
     c = critic.offset_weights(tau, 1)
-    jaxpr = jax.make_jaxpr(lambda p: critic.quantiles_and_read(
-        p, jnp.ones((5, OBS)), jnp.zeros((5, ACT)), jnp.zeros((5, 2, ACT)), tau, c, 0, size))(
-        mqn_params)
+    jaxpr = jax.make_jaxpr(lambda p: reads.quantiles_and_read(
+        critic, p, jnp.ones((5, OBS)), jnp.zeros((5, ACT)), jnp.zeros((5, 2, ACT)), tau, c, 0,
+        size))(mqn_params)
     rows = _dot_rows(jaxpr.jaxpr)
     assert 5 * (16 + 2 * size) in rows
     assert not any(r > 5 * (16 + 2 * size) for r in rows)
@@ -952,7 +953,7 @@ def test_an_iqn_reads_its_quantile_through_a_one_hot():
 
 
 # ---------------------------------------------------------------------------------------------
-# 9. the critic read in blocks of the batch (Critic.batch_blocks)
+# 9. the critic read in blocks of the batch (fast.reads.quantiles_in_blocks)
 # ---------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("kind, shared", [(kind, False) for kind in _KINDS]
@@ -962,8 +963,8 @@ def test_quantiles_in_blocks_equal_the_whole_batch(mqn_params, iqn_params, kind,
     """Values and parameter gradients of a batch read in 4 blocks (recomputed in the backward
     pass) against the whole batch: per-input sorted sets, and one set shared by every input
     (a partial set under `width`, read through its grid)."""
-    monkeypatch.setattr(networks, "BLOCK_MIN_ROWS", 1)
-    monkeypatch.setattr(networks, "BLOCK_MIN_ELEMENTS", 1)
+    monkeypatch.setattr(reads, "BLOCK_MIN_ROWS", 1)
+    monkeypatch.setattr(reads, "BLOCK_MIN_ELEMENTS", 1)
     params = iqn_params if kind[0] == "iqn" else mqn_params
     rng = np.random.default_rng(5)
     obs = rng.standard_normal((8, OBS)).astype(np.float32)
@@ -975,9 +976,9 @@ def test_quantiles_in_blocks_equal_the_whole_batch(mqn_params, iqn_params, kind,
     cot = rng.standard_normal((2, 8, 6)).astype(np.float32)
     out = []
     for blocks in (1, 4):
-        critic = _critic(kind=kind[0], anchor=kind[1], gap_weight=kind[2], nonneg=kind[3],
-                         batch_blocks=blocks)
-        read = lambda p, critic=critic: critic.quantiles(p, obs, act, fractions)  # noqa: E731
+        critic = _critic(kind=kind[0], anchor=kind[1], gap_weight=kind[2], nonneg=kind[3])
+        read = lambda p, critic=critic, blocks=blocks: reads.quantiles_in_blocks(  # noqa: E731
+            critic, p, obs, act, fractions, blocks)
         out.append(jax.jit(lambda p, read=read: (read(p), jax.vjp(read, p)[1](cot)[0]))(params))
     (z_whole, g_whole), (z_blocks, g_blocks) = out
     assert z_blocks.shape == (2, 8, 6)

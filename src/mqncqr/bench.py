@@ -29,8 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mqncqr.algos import get_algorithm
-from mqncqr.cost import expected_update_flops
 from mqncqr.data.dataset import Batch
+from mqncqr.fast.cost import expected_update_flops
 from mqncqr.tasks import get_task
 from mqncqr.train import batch_mesh, compiler_options, make_train_chunk, replicated
 
@@ -55,7 +55,7 @@ class Case:
 
     @property
     def matmul_dtype(self) -> str:
-        return dict(self.overrides).get("matmul_dtype", "float32")
+        return "bfloat16" if dict(self.overrides).get("execution") == "cpu-bf16" else "float32"
 
 
 CASES = {
@@ -64,30 +64,30 @@ CASES = {
     # (the penalty read one fraction at a time, the default)
     "mqn-cqr-cql": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql").items()),
                         scan_steps=8),
-    # the same math evaluating the penalty's whole set of fractions at once (the reference)
-    "mqn-cqr-cql-whole-set": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql",
-                                                        penalty_by_fraction=False).items()),
-                                  scan_steps=4),  # seconds per update
+    # the same update executed plainly, every quantile set read whole (the reference)
+    "mqn-cqr-cql-plain": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql",
+                                                    execution="plain").items()),
+                              scan_steps=4),  # seconds per update
     "mqn-cqr-cql-bf16": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql",
-                                                   matmul_dtype="bfloat16").items()),
+                                                   execution="cpu-bf16").items()),
                              scan_steps=8),
     # the documented faster configuration (the bench's mqn-cqr-cql-fast): the project's default
     # MQN (median, width, softplus), whose penalty reads its single tau_c through a small grid
-    # of 8 cells instead of the full sorted set of 32 fractions (its 8 critic blocks of the
-    # batch, the default, named so that the case does not follow a change of the default)
-    "mqn-cqr-cql-fast": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8)),
+    # of 8 cells instead of the full sorted set of 32 fractions (the `cpu` plan, named so
+    # that the case does not follow a change of `auto`)
+    "mqn-cqr-cql-fast": Case("mqn-cqr", (("penalty", "cql"), ("execution", "cpu")),
                              scan_steps=8),
     "mqn-cqr-paper": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper").items())),
     "mqn-cqr-paper-default": Case("mqn-cqr", (("penalty", "paper"),)),
     # the paper's risk-averse actor (CVaR_0.1) on the released MQN: its full set's weights
-    # need only the columns below 0.1 (`networks.Critic.weighted_sum`)
+    # need only the columns below 0.1 (`fast.reads.weighted_sum`)
     "mqn-cqr-paper-cvar": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper",
                                                      risk="cvar:0.1").items())),
     # the same with bf16 matmuls (fp32 accumulation): does reduced precision pay here?
-    "mqn-cqr-cql-fast-bf16": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8),
-                                              ("matmul_dtype", "bfloat16")), scan_steps=8),
+    "mqn-cqr-cql-fast-bf16": Case("mqn-cqr", (("penalty", "cql"), ("execution", "cpu-bf16")),
+                                  scan_steps=8),
     "mqn-cqr-paper-bf16": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="paper",
-                                                     matmul_dtype="bfloat16").items())),
+                                                     execution="cpu-bf16").items())),
     # SAC as `mqncqr collect` trains it: twin Q networks 2 x 256, no penalty
     "sac": Case("cql", (("cql_penalty", False), ("q_layers", 2)), scan_steps=200),
     "cql": Case("cql", scan_steps=20),
@@ -96,15 +96,12 @@ CASES = {
                                  seeds=5, scan_steps=4),
     "mqn-cqr-cql-5seeds": Case("mqn-cqr", tuple(dict(RELEASED_MQN, penalty="cql").items()),
                                seeds=5, scan_steps=8),
-    # for a GPU, where a loop of small kernels may lose to one large pass: -fast with its
-    # penalty's grid evaluated at once, and the whole-set reference vmapped over 5 seeds
-    # (about 28 GB; under a vmap the by-fraction loop runs to the longest seed's index)
-    "mqn-cqr-cql-fast-whole-set": Case("mqn-cqr", (("penalty", "cql"), ("critic_batch_blocks", 8),
-                                                   ("penalty_by_fraction", False)),
-                                       scan_steps=8),
-    "mqn-cqr-cql-whole-set-5seeds": Case("mqn-cqr", tuple(dict(
-        RELEASED_MQN, penalty="cql", penalty_by_fraction=False).items()), seeds=5,
-        scan_steps=4),
+    # for a GPU, where a loop of small kernels may lose to one large pass: -fast and the
+    # released code's update executed plainly, the latter vmapped over 5 seeds (about 28 GB)
+    "mqn-cqr-cql-fast-plain": Case("mqn-cqr", (("penalty", "cql"), ("execution", "plain")),
+                                   scan_steps=8),
+    "mqn-cqr-cql-plain-5seeds": Case("mqn-cqr", tuple(dict(
+        RELEASED_MQN, penalty="cql", execution="plain").items()), seeds=5, scan_steps=4),
     # what `mqncqr train` runs with no arguments (Risky PointMass), and the two-paths task:
     # small updates, one device, K = 250 as in training
     "mqn-cqr-pointmass": Case("mqn-cqr", task="pointmass", scan_steps=250),
@@ -127,7 +124,7 @@ for _name in ("mqn-cqr-cql-bf16", "mqn-cqr-cql-fast-bf16", "mqn-cqr-paper-bf16")
 # -8dev cases: naming one makes JAX create 8 CPU devices for the whole bench, which slow its
 # 1-device cases (docs/performance.md#the-default---batch-devices-auto), so they are run on
 # their own
-TOO_LARGE_FOR_CPU = ("mqn-cqr-cql-5seeds", "mqn-cqr-cql-whole-set-5seeds")
+TOO_LARGE_FOR_CPU = ("mqn-cqr-cql-5seeds", "mqn-cqr-cql-plain-5seeds")
 RUN_ALONE = tuple(n for n in CASES if n.endswith("-8dev"))
 ALL_CASES = tuple(n for n in CASES if n not in TOO_LARGE_FOR_CPU + RUN_ALONE)
 # what `mqncqr bench` runs without --cases, in a few minutes: the released code's update,

@@ -50,6 +50,26 @@ def cql_gap(z_ood, log_q, z_data):
     return jnp.mean(cql_ood_logsumexp(z_ood, log_q)) - jnp.mean(z_data)
 
 
+def location_gap(b_ood, log_q, b_data):
+    """The `location` penalty's gap for one MQN critic: the CQL(H) gap of its base values
+    (docs/algorithm.md#the-cqr-penalty). b_ood [B, M] b(s, a_m) of the sampled actions,
+    log_q [B, M] their log-densities (detached), b_data [B] b(s, a) of the dataset actions.
+    The base shifts every quantile of an action alike (Z = b + offsets of the gaps), so the
+    penalty moves the distribution's location and leaves its shape to quantile regression."""
+    return cql_gap(b_ood, log_q, b_data[:, None])
+
+
+def penalty_loss(penalty: str, gaps, log_alpha_prime, weight: float, threshold: float):
+    """The critic loss's conservative term from the gaps [E] of a `penalty`: `cql` and
+    `location`, :func:`conservative_term` (Lagrange-scaled when threshold > 0); `paper`
+    (eq. 15), w * sum_k gap_k; `none`, 0."""
+    if penalty in ("cql", "location"):
+        return conservative_term(gaps, log_alpha_prime, weight, threshold)
+    if penalty == "paper":
+        return weight * jnp.sum(gaps)
+    return jnp.zeros((), gaps.dtype)
+
+
 def cql_ood_logsumexp(z_ood, log_q):
     """The gap's first term per state: logsumexp_m (z_ood - log_q). [..., M] -> [...]."""
     return jax.nn.logsumexp(z_ood - jax.lax.stop_gradient(log_q), axis=-1)

@@ -19,7 +19,6 @@ import jax.numpy as jnp
 from jax.scipy.special import ndtr, ndtri
 
 from mqncqr.fractions import Fractions, sample_fractions, scale_fractions
-from mqncqr.networks import Critic
 
 KINDS = ("neutral", "cvar", "wang", "cpw", "pow")
 _EPS = 1e-6
@@ -65,7 +64,7 @@ class RiskMeasure:
     def low_tail(self) -> bool:
         """Whether its weights on a full set put mass on the few cells below eta only (a CVaR
         with eta <= 0.25), so that a reader of the set may skip the rest
-        (`networks.Critic.weighted_sum`'s window)."""
+        (`fast.reads.weighted_sum`'s window)."""
         return self.kind == "cvar" and self.param <= 0.25
 
     def distort(self, u):
@@ -163,13 +162,9 @@ def risk_fractions(critic, risk: RiskMeasure, key, batch: int, n: int, scheme: s
     return distorted_fractions(risk, scheme, key, batch, n)
 
 
-def risk_values(critic, params, obs, act, fractions, weights, low_tail: bool = False):
+def risk_values(critic, params, obs, act, fractions, weights):
     """sum_k weights_k Z(s, a, tau_k) for every ensemble member. obs [B, S], act [B, A],
-    fractions and weights [B, K] (`risk_fractions`) -> [E, B]. `low_tail`: the weights are
-    a low-tail risk's (`RiskMeasure.low_tail`), so a library critic reads only the fractions
-    they need (`networks.Critic.weighted_sum`)."""
-    if isinstance(critic, Critic):
-        return critic.weighted_sum(params, obs, act, fractions, weights, window=low_tail)
+    fractions and weights [B, K] (`risk_fractions`) -> [E, B]."""
     z = critic.quantiles(params, obs, act, fractions)  # [E, B, K]
     return jnp.sum(z * weights, axis=-1)  # [E, B]
 
@@ -179,4 +174,4 @@ def estimate_risk(critic, params, obs, act, risk: RiskMeasure, key, n: int, sche
     """rho_eta of Z(s, a) for every ensemble member. obs [B, S], act [B, A] -> [E, B]."""
     fractions, weights = risk_fractions(critic, risk, key, obs.shape[0], n, scheme,
                                         released_clip)
-    return risk_values(critic, params, obs, act, fractions, weights, risk.low_tail)
+    return risk_values(critic, params, obs, act, fractions, weights)

@@ -29,9 +29,9 @@ import numpy as np
 from flax import serialization
 
 from mqncqr.algos import Algorithm
-from mqncqr.blocks import batch_split
 from mqncqr.data.dataset import Batch, TransitionDataset
 from mqncqr.evaluate import EVAL_KEYS, evaluate
+from mqncqr.fast.blocks import batch_split
 from mqncqr.io import read_json, write_bytes_atomic, write_json_atomic
 
 PROGRESS_COLUMNS = ("step", "critic_loss", "actor_loss", "crossing_ratio", "z_low", "z_mean",
@@ -192,7 +192,7 @@ def auto_split_devices(algo: Algorithm, config, obs_dim: int, act_dim: int) -> i
 def update_gflop(algo: Algorithm, config, obs_dim: int, act_dim: int) -> float:
     """Matmul GFLOP of one update (`cost.update_matmul_flops`, traced on shapes alone, so JAX's
     backend is not started), the size the CPU policies go by; cached: several ask."""
-    from mqncqr.cost import update_matmul_flops
+    from mqncqr.fast.cost import update_matmul_flops
 
     key = (algo.name, repr(config), obs_dim, act_dim)
     if key not in _GFLOP_CACHE:
@@ -252,7 +252,7 @@ def replicated(tree, mesh: jax.sharding.Mesh | None):
 
 def compiler_options(algo: Algorithm, config, devices: int, obs_dim: int, act_dim: int
                      ) -> dict:
-    """The XLA options `algo`'s block of updates compiles with: on a CPU backend, its
+    """The XLA options `algo`'s chunk of updates compiles with: on a CPU backend, its
     `cpu_compiler_options` for the config, devices per minibatch and update size, if this
     XLA accepts them (an experimental option may go in a later one: then XLA's defaults),
     else none."""
@@ -411,7 +411,7 @@ class TrainingInterrupted(Exception):
 
 
 class TrainingDiverged(FloatingPointError):
-    """A block of updates gave non-finite metrics; the message says what is kept."""
+    """A chunk of updates gave non-finite metrics; the message says what is kept."""
 
 
 class _StopOnSigint:
@@ -856,7 +856,7 @@ def _configuration_of(saved: dict, source: str):
         algo = get_algorithm(saved["algo"])
         fields = {f.name: f for f in dataclasses.fields(algo.config_cls)}
         values = {k: tuple(v) if isinstance(v, list) and k in fields else v
-                  for k, v in saved["config"].items() if k not in algo.retired_fields}
+                  for k, v in algo.upgrade_config(saved["config"]).items()}
         config = algo.config_cls(**values)
         run = saved.get("run", {})
         run = RunArgs(**{**run, "preset": tuple(run.get("preset", ())),

@@ -1,13 +1,21 @@
 """MQN-CQR (Algorithm 1 of the paper): config, train state and one jitted update.
 
-Read top to bottom: config -> state -> critic loss (TD + conservative penalty) -> Lagrange
-and temperature steps -> actor loss (risk of Z) -> soft target update -> diagnostics.
-The same update with ``critic="iqn"`` is IQN-CQR / CODAC (the paper's Fig. 7 ablation).
+Read top to bottom: config -> state -> the penalty's fraction and gaps (eq. 15, CQL(H)) ->
+the critic loss (the quantile loss of eq. 18-20 + penalty) -> the actor's risk (eq. 21) ->
+`update`: TD target, critic step, Lagrange and temperature steps, actor step, soft targets,
+diagnostics. The same update with ``critic="iqn"`` is IQN-CQR / CODAC (the paper's Fig. 7
+ablation).
+
+This is the reference computation: every quantile set read whole by
+`networks.Critic.quantiles`. On a CPU the config's `execution` (default `auto`) hands the
+critic loss, the actor's risk and the TD target's read to `fast.mqn_cqr`, which computes the
+same values and gradients faster (tests/test_fast_equals_plain.py).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -23,28 +31,25 @@ from mqncqr.algos.common import (
     temperature_step,
     warm_start_actor_loss,
 )
-from mqncqr.blocks import block_sum, merge_blocks, split_blocks
 from mqncqr.data.dataset import Batch
 from mqncqr.diagnostics import crossing_ratio, tail_means
+from mqncqr.fast import EXECUTIONS, PLANS, ExecutionPlan, execution_plan
+from mqncqr.fast import mqn_cqr as fast_mqn_cqr
 from mqncqr.fractions import SCHEMES, Fractions, fixed_fractions, sample_fractions
 from mqncqr.losses import (
-    conservative_term,
     cql_gap,
-    cql_ood_logsumexp,
     lagrange_alpha,
     lagrange_loss,
+    location_gap,
+    penalty_loss,
     quantile_huber_loss,
 )
 from mqncqr.networks import (
     ANCHORS,
     GAP_WEIGHTS,
-    MATMUL_DTYPES,
     NONNEGS,
     Critic,
     TanhGaussianActor,
-    block_count,
-    read_window,
-    read_window_sizes,
     tanh_gaussian_sample,
 )
 from mqncqr.risk import RiskMeasure, risk_fractions, risk_values
@@ -53,8 +58,19 @@ from mqncqr.validation import FieldError, check_fields
 PENALTIES = ("cql", "paper", "none", "location")
 
 
-# fields of older versions that changed speed or memory only (`Algorithm.retired_fields`)
-RETIRED_FIELDS = frozenset({"penalty_chunks"})
+# fields of older versions that changed speed or memory only, now `execution`'s
+RETIRED_FIELDS = frozenset({"penalty_chunks", "penalty_by_fraction", "penalty_in_prediction",
+                            "penalty_window", "penalty_batch_blocks", "critic_batch_blocks",
+                            "matmul_dtype"})
+
+
+def upgrade_saved_config(values: dict) -> dict:
+    """A config.json's fields as this version reads them (`Algorithm.upgrade_config`): the
+    retired speed fields dropped, bf16 matmuls kept as `execution = "cpu-bf16"`."""
+    upgraded = {k: v for k, v in values.items() if k not in RETIRED_FIELDS}
+    if values.get("matmul_dtype") == "bfloat16" and "execution" not in values:
+        upgraded["execution"] = "cpu-bf16"
+    return upgraded
 
 
 @dataclasses.dataclass(frozen=True)
@@ -169,55 +185,24 @@ class MQNCQRConfig:
     diagnostics_batch: int = 32
     """Samples of each minibatch used for the training diagnostics (crossing ratio, Z tails; 0
     turns them off)."""
-    penalty_by_fraction: bool = True
-    """MQN: read the penalty's quantile (an index of a full sorted set under `count`, tau_c
-    through its grid under `width`) one fraction at a time, visiting only the fractions it
-    depends on (j <= index under the bottom anchor), in blocks of the batch, the gap's
-    gradient computed with it block by block (`Critic.read_index_reduced`): the same gaps
-    and gradients as evaluating the whole set at once (off), faster, in far less memory
-    (docs/performance.md#the-penalty-read-one-fraction-at-a-time)."""
-    penalty_in_prediction: bool = True
-    """MQN `count` with the `paper` penalty: evaluate the penalty's policy action in the
-    prediction's own pass, beside the dataset action at the same fractions (under `count`
-    the penalty reads the prediction's set), its fraction features shared and its gradient
-    computed block by block with the prediction's; off: the penalty on its own
-    (`penalty_by_fraction`). The same gaps and gradients, one pass fewer
-    (docs/performance.md#windowed-reads)."""
-    penalty_window: bool = True
-    """With `penalty_in_prediction`: evaluate the policy action only at the smallest window of
-    the set's fractions (a multiple of N/8) that its index needs, j <= index under the bottom
-    anchor (`networks.Critic.quantiles_and_read`, a `lax.switch` over the window sizes around
-    each block's value and gradient), instead of all N: the same gaps and gradients, 50
-    instead of 64 rows per state on average at N = 32 (docs/performance.md#windowed-reads)."""
-    penalty_batch_blocks: int = 8
-    """Most blocks of the batch for `penalty_by_fraction` (see `networks.block_count`): small
-    blocks keep one fraction's activations in cache."""
-    critic_batch_blocks: int = 8
-    """Most blocks of the batch (see `networks.block_count`: a pass small enough to stay in
-    cache whole, as on PointMass, is not split) for the critic's passes over the
-    dataset actions and the actor's risk (1: the whole batch at once; with
-    `penalty_in_prediction`, 1 + M times as many for the prediction's 1 + M actions per
-    state, so that a block holds as many rows as without the penalty). The prediction's loss
-    and the actor's risk are sums over states: each block's value and gradient are computed
-    together while its activations are in cache (`blocks.block_sum`); the TD target is read
-    in blocks. The same numbers as the whole batch (tests/test_mqn_cqr_update.py), with a
-    smaller peak of memory (docs/performance.md#block-sums)."""
-    matmul_dtype: str = "float32"
-    """Critic hidden-layer matmuls: 'float32', or 'bfloat16' inputs with fp32 accumulation
-    and fp32 results (parameters, losses and optimiser stay fp32)."""
+    execution: str = "auto"
+    """How the update is executed, never what it computes (`fast.ExecutionPlan`): 'plain'
+    (the critic's quantiles read whole, the reference), 'cpu' (reads by fraction, through
+    windows and in blocks of the batch: the same numbers, faster on a CPU), 'cpu-bf16' (and
+    bf16 matmul inputs: within 1% of fp32), or 'auto' (default: 'cpu' on a CPU backend,
+    else 'plain'; docs/performance.md)."""
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad field."""
         choices = dict(critic=("mqn", "iqn"), anchor=ANCHORS, gap_weight=GAP_WEIGHTS,
                        nonneg=NONNEGS, fraction_scheme=SCHEMES, penalty=PENALTIES,
-                       matmul_dtype=MATMUL_DTYPES)
+                       execution=EXECUTIONS)
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise FieldError(name, getattr(self, name), f"is not one of {allowed}")
         check_fields(self, counts=("hidden", "embed_dim", "actor_hidden", "n_quantiles",
                                    "n_target_quantiles", "n_risk_quantiles", "batch_size",
-                                   "num_penalty_actions", "grid_size",
-                                   "penalty_batch_blocks", "critic_batch_blocks"),
+                                   "num_penalty_actions", "grid_size"),
                      positive=("critic_lr", "actor_lr", "lagrange_lr", "gap_scale", "kappa",
                                "alpha", "layer_norm_eps")
                      + tuple(name for name in ("alpha_lr", "alpha_init")
@@ -233,8 +218,10 @@ class MQNCQRConfig:
 
     @property
     def critic_net(self) -> Critic:
+        matmul_dtype = PLANS[self.execution].matmul_dtype if self.execution in PLANS else (
+            "float32")  # `auto` never takes bf16
         return Critic(self.critic, self.hidden, self.embed_dim, self.anchor, self.gap_weight,
-                      self.gap_scale, self.nonneg, self.grid_size, self.matmul_dtype,
+                      self.gap_scale, self.nonneg, self.grid_size, matmul_dtype,
                       layer_norm_eps=self.layer_norm_eps)
 
 
@@ -326,260 +313,71 @@ def penalty_fraction(config: MQNCQRConfig, key, pred: Fractions, lead: tuple) ->
     return Fractions(tau, jnp.ones_like(tau), full=False), 0
 
 
-def _by_fraction_reading(config: MQNCQRConfig, critic: Critic, fractions: Fractions, index,
-                         batch: int, m: int):
-    """(fractions of a full sorted set, index into it, blocks of the batch) for reading the
-    penalty one fraction at a time, or None when `penalty_by_fraction` does not apply."""
-    if not (config.penalty_by_fraction and config.critic == "mqn"):
-        return None
-    tau = fractions.tau
-    if not fractions.full:  # `width`: tau_c through the grid between the anchor and it
-        tau, index = critic.grid_union(tau)
-        index = index[..., 0]
-    return tau, index, block_count(batch, m, config.penalty_batch_blocks)
-
-
-def penalty_values(config: MQNCQRConfig, critic: Critic, params, obs, ood_action,
-                   fractions: Fractions, index):
-    """Z_k(s, a_m, tau_c) of every sampled action. obs [B, S], ood_action [B, M, A] -> [E, B, M].
-
-    The penalty is where the update's activations are largest ([E, B, M, N, H] under
-    `count`). An index of a full set is read one fraction at a time when
-    `penalty_by_fraction` is on (:meth:`Critic.read_index`).
-    """
-    batch, m = ood_action.shape[:2]
-    if by_fraction := _by_fraction_reading(config, critic, fractions, index, batch, m):
-        tau, index, blocks = by_fraction
-        shared = tau.shape[0] == 1  # one set for every state (tau_c's grid): embedded once
-        blocked = split_blocks(blocks, (obs, ood_action) + (() if shared else (tau,)))
-        values = jax.lax.map(lambda xs: critic.read_index(
-            params, xs[0][:, None, :], xs[1], tau if shared else xs[2], index),
-            blocked)  # [blocks, E, B/blocks, M]
-        return merge_blocks(jnp.moveaxis(values, 0, 1), axis=1)  # [E, B, M]
-    return critic.quantiles(params, obs[:, None, :], ood_action, fractions)[..., index]
-
-
-def penalty_gaps(config: MQNCQRConfig, critic: Critic, params, obs, ood_action, ood_logq,
-                 fractions: Fractions, index, z_data):
+def penalty_gaps(config: MQNCQRConfig, critic: Critic, params, batch: Batch, z_data,
+                 ood: tuple):
     """The conservative gap of every critic (docs/algorithm.md#the-cqr-penalty). -> [E].
 
-    `cql`: E_s[logsumexp_m (Z_k(s, a_m, tau_c) - log q(a_m))] - E[mean_i Z(s, a, tau_i)] of
-    the dataset actions (`cql_gap`); `paper` (eq. 15): the mean of Z_k(s, a, tau_c) over the
-    sampled actions. obs [B, S], ood_action [B, M, A], ood_logq [B, M], z_data [E, B, N].
-    """
-    data_term = jnp.mean(z_data, axis=(1, 2)) if config.penalty == "cql" else 0.0  # [E]
-    return penalty_ood_terms(config, critic, params, obs, ood_action, ood_logq, fractions,
-                             index) - data_term
-
-
-def penalty_ood_terms(config: MQNCQRConfig, critic: Critic, params, obs, ood_action, ood_logq,
-                      fractions: Fractions, index):
-    """The sampled actions' term of each critic's gap (`penalty_gaps` without its data term).
-
-    `cql`: E_s[logsumexp_m (Z_k(s, a_m, tau_c) - log q(a_m))]; `paper`: the mean of
-    Z_k(s, a, tau_c). -> [E]. With `penalty_by_fraction` on an MQN it is read by
-    :meth:`Critic.read_index_reduced`, which computes its gradient with it, block by block
-    (the same numbers as `penalty_values`, tests/test_mqn_cqr_update.py).
-    """
-    batch, m = ood_action.shape[:2]
-    if config.penalty == "cql":
-        per_state = cql_ood_logsumexp  # (z [..., M], log q [..., M]) -> [...]
-    else:
-        per_state = lambda z, log_q: jnp.mean(z, axis=-1)  # noqa: E731
-    if by_fraction := _by_fraction_reading(config, critic, fractions, index, batch, m):
-        tau, index, blocks = by_fraction
-        total = critic.read_index_reduced(
-            params, obs, ood_action, tau, index,
-            lambda z, log_q: jnp.sum(per_state(z, log_q)), ood_logq, blocks)  # [E]
-        return total / batch
-    z_ood = penalty_values(config, critic, params, obs, ood_action, fractions, index)
-    return jnp.mean(per_state(z_ood, ood_logq), axis=1)  # [E, B, M] -> [E]
-
-
-def penalty_in_prediction(config: MQNCQRConfig) -> bool:
-    """Whether the `paper` penalty is read in the prediction's own pass (the field
-    `penalty_in_prediction`): under `count` its fractions are the prediction's set, and it
-    reads one action per state, so its rows cost no more than the dataset action's."""
-    return (config.penalty_in_prediction and config.penalty == "paper"
-            and config.critic == "mqn" and config.gap_weight == "count")
-
-
-def reads_penalty_window(config: MQNCQRConfig) -> bool:
-    """Whether `prediction_terms` reads the penalty's actions through a window of the set
-    (the field `penalty_window`, with `penalty_in_prediction`, on a set of at least 8)."""
-    return penalty_in_prediction(config) and config.penalty_window and config.n_quantiles >= 8
-
-
-def gap_weight_in_loss(config: MQNCQRConfig, log_alpha_prime):
-    """d(critic loss) / d(gap_k) of the `cql` penalty, the same for every k: its conservative
-    term is linear in the gaps (w alpha' with the Lagrange multiplier, w without it). Taken
-    from `conservative_term` itself; 0 for the other penalties, whose gaps have no data term."""
-    if config.penalty != "cql":
-        return jnp.asarray(0.0)
-    slope = jax.grad(lambda gaps: conservative_term(gaps, log_alpha_prime, config.min_z_weight,
-                                                    config.lagrange_threshold))
-    return jax.lax.stop_gradient(slope(jnp.zeros(1))[0])
-
-
-def prediction_terms(config: MQNCQRConfig, critic: Critic, params, obs, act, pred: Fractions,
-                     target, target_weights, data_weight, penalty=None):
-    """The critic loss's terms that read Z at the dataset actions, and their gradient.
-
-    Returns (sum_k qr_k - data_weight * sum_k data_k + w * sum_k ood_k, qr [E], data [E],
-    ood [E]): qr_k the quantile Huber loss of critic k (eq. 18-20), data_k the mean of its
-    Z(s, a, tau_i), the `cql` gap's second term. The first is the one to differentiate (the
-    others are values only). obs [B, S], act [B, A], pred [B, N], target and target_weights
-    [B, N'] (constants), data_weight: `gap_weight_in_loss` (0 unless `cql`).
-
-    penalty: None (ood = 0), or (actions [B, M, A], index, w) of a penalty read at the
-    prediction's own fractions (`penalty_in_prediction`): ood_k is the mean over states and
-    actions of Z_k(s, a_m, tau_index), evaluated in the same pass as the dataset actions, the
-    fraction features phi(tau_i) computed once for all 1 + M actions of a state; with
-    `penalty_window`, the M actions only at the window of fractions the index needs
-    (`networks.Critic.quantiles_and_read`, one branch per window size).
-
-    With `critic_batch_blocks` > 1, it is a sum over blocks of states computed with its
-    gradient block by block (`blocks.block_sum`), each block's activations back-propagated
-    while in cache: the same numbers as the whole batch (tests/test_mqn_cqr_update.py).
-    """
-    batch, n = obs.shape[0], pred.tau.shape[-1]
-    ood_action, index, ood_weight = (None, 0, 0.0) if penalty is None else penalty
-    m = 0 if ood_action is None else ood_action.shape[1]
-    # 1 + M actions per state: (1 + M) times the blocks, so that each holds as many rows as
-    # the prediction alone and stays in cache (docs/performance.md#windowed-reads);
-    # 1 stays the whole batch
-    most = config.critic_batch_blocks * (1 + m) if config.critic_batch_blocks > 1 else 1
-    blocks = block_count(batch, n * (1 + m), most, width=config.hidden)
-
-    # the penalty action through a window of the set (`penalty_window`): one branch per size
-    window = penalty is not None and reads_penalty_window(config)
-    sizes = read_window_sizes(n)
-    c = first = size_index = None
-    if window:
-        c = jax.lax.stop_gradient(critic.offset_weights(
-            jnp.broadcast_to(pred.tau, (batch, n)), index))  # [B, N]
-        first, size_index = read_window(c, sizes)
-
-    def terms(params, _, data, shared, branch=None):  # b states -> their share of the sums
-        o, a, tau, widths, y, y_weights, a_ood, c = data
-        data_weight, index, ood_weight, first = shared
-        if a_ood is None:
-            z = critic.quantiles(params, o, a, Fractions(tau, widths, pred.full))  # [E, b, N]
-            ood = jnp.zeros(z.shape[0])
-        elif branch is not None:  # the dataset action's N rows and M x window the others'
-            z, z_ood = critic.quantiles_and_read(params, o, a, a_ood, tau, c, first,
-                                                 sizes[branch])  # [E, b, N], [E, b, M]
-            ood = jnp.sum(z_ood, axis=(1, 2)) / (batch * m)  # [E]
-        else:  # all 1 + M actions of a state in one pass, sharing phi(tau_i)
-            actions = jnp.concatenate([a[:, None, :], a_ood], axis=1)  # [b, 1 + M, A]
-            z_all = critic.quantiles(params, o[:, None, :], actions, Fractions(
-                tau[:, None, :], widths[:, None, :], pred.full))  # [E, b, 1 + M, N]
-            z = z_all[:, :, 0]  # [E, b, N]
-            ood = jnp.sum(jnp.take(z_all[:, :, 1:], index, axis=-1), axis=(1, 2)) / (
-                batch * m)  # [E]
-        share = o.shape[0] / batch
-        qr = share * jax.vmap(lambda zk: quantile_huber_loss(
-            zk, tau, y, y_weights, config.kappa))(z)  # [E]
-        data_term = jnp.sum(z, axis=(1, 2)) / (batch * n)  # [E]
-        value = jnp.sum(qr) - data_weight * jnp.sum(data_term) + ood_weight * jnp.sum(ood)
-        return value, (qr, data_term, ood)
-
-    data = (obs, act, jnp.broadcast_to(pred.tau, (batch, n)),
-            jnp.broadcast_to(pred.widths, (batch, n)), target,
-            jnp.broadcast_to(target_weights, target.shape), ood_action, c)
-    shared = (data_weight, jnp.asarray(index), jnp.asarray(ood_weight), first)
-    value, (qr, data_term, ood) = block_sum(terms, blocks, params, (), data, shared,
-                                            (size_index, len(sizes)) if window else None)
-    return value, qr, data_term, ood
-
-
-def actor_risk_sum(config: MQNCQRConfig, critic: Critic, critic_params, obs, action,
-                   fractions: Fractions, weights):
-    """sum over states of min_k rho(Z_k(s, a)) (the actor's objective, eq. 21), differentiable
-    in the actions. obs [B, S], action [B, A], fractions and weights [B, K] (`risk_fractions`).
-
-    With `critic_batch_blocks` > 1 its gradient in the actions is computed with it, one block
-    of states at a time (`blocks.block_sum`); the same numbers as the whole batch. For a
-    low-tail risk (`RiskMeasure.low_tail`) each block reads only the fractions its weights
-    need (`networks.Critic.weighted_sum`).
-    """
-    batch, k = obs.shape[0], fractions.tau.shape[-1]
-    low_tail = RiskMeasure.parse(config.risk).low_tail
-
-    def risk_sum(_, action, data, critic_params):  # b states -> their sum
-        o, tau, widths, w = data
-        values = risk_values(critic, critic_params, o, action,
-                             Fractions(tau, widths, fractions.full), w, low_tail)  # [E, b]
-        return jnp.sum(jnp.min(values, axis=0)), ()
-
-    data = (obs,) + tuple(jnp.broadcast_to(x, (batch, k))
-                          for x in (fractions.tau, fractions.widths, weights))
-    blocks = block_count(batch, k, config.critic_batch_blocks, width=config.hidden)
-    return block_sum(risk_sum, blocks, (), action, data, critic_params)[0]
-
-
-def location_gaps(critic: Critic, params, obs, act, ood_action, ood_logq):
-    """The `location` penalty's gap of every critic: the CQL(H) gap (`losses.cql_gap`) of the
-    base values, E_s[logsumexp_m (b_k(s, a_m) - log q(a_m))] - E_D[b_k(s, a)]. -> [E].
-
-    Z_k(s, a, tau) = b_k(s, a) + offsets of the gaps, and the base has no parameter in common
-    with the gaps (`networks.MQNCritic`): the penalty's gradient moves every quantile of an
-    action together. obs [B, S], act [B, A], ood_action [B, M, A], ood_logq [B, M].
-    """
-    b_ood = critic.base_values(params, obs[:, None, :], ood_action)  # [E, B, M]
-    b_data = critic.base_values(params, obs, act)[..., None]  # [E, B, 1]
-    return jax.vmap(cql_gap, in_axes=(0, None, 0))(b_ood, ood_logq, b_data)
-
-
-def critic_loss_of(critic_params, config: MQNCQRConfig, batch: Batch, pred: Fractions, target,
-                   target_weights, ood: tuple, log_alpha_prime):
-    """The critic loss sum_k qr_k + penalty (eq. 18-20 and docs/algorithm.md#the-cqr-penalty)
-    -> (loss, (mean qr, gaps [E])). target and target_weights [B, N'] (constants); ood: the
+    `cql`: E_s[logsumexp_m (Z_k(s, a_m, tau_c) - log q(a_m))] - E_D[mean_i Z_k(s, a, tau_i)]
+    (`losses.cql_gap`); `paper` (eq. 15): the mean of Z_k(s, a, tau_c) over the sampled
+    actions; `location`: the `cql` gap of the base values b_k(s, a) (`losses.location_gap`);
+    `none`: 0. z_data [E, B, N]: the prediction's Z of the dataset actions; ood: the
     penalty's (actions [B, M, A], log q [B, M], fractions, index).
-
-    The conservative term is linear in the gaps with the same weight on each
-    (`gap_weight_in_loss`), so the `cql` gap's data term, whose Z values are the
-    prediction's, is differentiated inside `prediction_terms` (block by block with
-    `critic_batch_blocks` > 1) and enters the gaps here as a value only; so does the whole
-    `paper` gap when `penalty_in_prediction` reads it in the same pass.
     """
+    ood_action, ood_logq, fractions, index = ood
+    if config.penalty == "none":
+        return jnp.zeros(z_data.shape[0])
+    if config.penalty == "location":  # Z = b + offsets: the base alone moves every quantile
+        b_ood = critic.base_values(params, batch.obs[:, None, :], ood_action)  # [E, B, M]
+        b_data = critic.base_values(params, batch.obs, batch.actions)  # [E, B]
+        return jax.vmap(location_gap, in_axes=(0, None, 0))(b_ood, ood_logq, b_data)
+    z_ood = critic.quantiles(params, batch.obs[:, None, :], ood_action,
+                             fractions)[..., index]  # [E, B, M]: Z_k(s, a_m, tau_c)
+    if config.penalty == "cql":
+        return jax.vmap(cql_gap, in_axes=(0, None, 0))(z_ood, ood_logq, z_data)
+    return jnp.mean(z_ood, axis=(1, 2))  # eq. 15: push Z of policy actions down
+
+
+def critic_loss(critic_params, config: MQNCQRConfig, plan: ExecutionPlan, batch: Batch,
+                pred: Fractions, target, target_weights, ood: tuple, log_alpha_prime):
+    """The critic loss sum_k qr_k + penalty(gaps) (eq. 18-20, 15) -> (loss, (mean qr, gaps
+    [E])). qr_k: the quantile Huber loss of critic k's Z(s, a, tau_i) at the dataset actions
+    against the target [B, N'] (weights [B, N'], constants); the penalty: `penalty_gaps`
+    through `losses.penalty_loss` (Lagrange-scaled for `cql` and `location`). Under a fast
+    plan, `fast.mqn_cqr.critic_loss` computes the same value and gradient."""
+    if not plan.plain:
+        return fast_mqn_cqr.critic_loss(critic_params, config, plan, batch, pred, target,
+                                        target_weights, ood, log_alpha_prime)
     critic = config.critic_net
-    ood_action, ood_logq, ood_fractions, ood_index = ood
-    data_weight = gap_weight_in_loss(config, log_alpha_prime)  # 0 unless `cql`
-    fused = penalty_in_prediction(config)
     with jax.named_scope("prediction"):
-        prediction, qr, data_term, ood_term = prediction_terms(
-            config, critic, critic_params, batch.obs, batch.actions, pred, target,
-            target_weights, data_weight,
-            (ood_action, ood_index, config.min_z_weight) if fused else None)
-    gaps = jnp.zeros(qr.shape[0])
-    penalty = jnp.asarray(0.0)
-    if fused:  # eq. 15, its value only: its gradient is in `prediction`
-        gaps = ood_term
-        penalty = config.min_z_weight * jnp.sum(gaps)
-    elif config.penalty == "location":
-        with jax.named_scope("penalty"):
-            gaps = location_gaps(critic, critic_params, batch.obs, batch.actions, ood_action,
-                                 ood_logq)  # [E]
-        penalty = conservative_term(gaps, log_alpha_prime, config.min_z_weight,
-                                    config.lagrange_threshold)
-    elif config.penalty != "none":
-        with jax.named_scope("penalty"):
-            gaps = penalty_ood_terms(config, critic, critic_params, batch.obs, ood_action,
-                                     ood_logq, ood_fractions, ood_index)  # [E]
-        if config.penalty == "cql":
-            gaps = gaps - jax.lax.stop_gradient(data_term)  # its gradient: in `prediction`
-            penalty = conservative_term(gaps, log_alpha_prime, config.min_z_weight,
-                                        config.lagrange_threshold)
-        else:  # eq. 15: push Z of policy actions down
-            penalty = config.min_z_weight * jnp.sum(gaps)
-    # the value sum_k qr_k + penalty, the gradient of `prediction` + penalty
-    loss = jnp.sum(qr) + penalty + (prediction - jax.lax.stop_gradient(prediction))
-    return loss, (jnp.mean(qr), gaps)
+        z = critic.quantiles(critic_params, batch.obs, batch.actions, pred)  # [E, B, N]
+    qr = jax.vmap(lambda zk: quantile_huber_loss(zk, pred.tau, target, target_weights,
+                                                 config.kappa))(z)  # [E]
+    with jax.named_scope("penalty"):
+        gaps = penalty_gaps(config, critic, critic_params, batch, z, ood)  # [E]
+    penalty = penalty_loss(config.penalty, gaps, log_alpha_prime, config.min_z_weight,
+                           config.lagrange_threshold)
+    return jnp.sum(qr) + penalty, (jnp.mean(qr), gaps)
 
 
-def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
-    """One MQN-CQR update: critic, Lagrange, actor, temperature, targets. Pure; jit it."""
+def actor_risk(config: MQNCQRConfig, plan: ExecutionPlan, critic: Critic, critic_params, obs,
+               action, fractions: Fractions, weights):
+    """mean_s min_k rho(Z_k(s, a)) (the actor's objective, eq. 21), differentiable in the
+    actions: rho(Z) = sum_j weights_j Z(tau_j) at the risk's fractions. obs [B, S], action
+    [B, A], fractions and weights [B, K] (`risk.risk_fractions`). Under a fast plan,
+    `fast.mqn_cqr.actor_risk_sum` computes the same number."""
+    if not plan.plain:
+        return fast_mqn_cqr.actor_risk_sum(config, plan, critic, critic_params, obs, action,
+                                           fractions, weights) / obs.shape[0]
+    values = risk_values(critic, critic_params, obs, action, fractions, weights)  # [E, B]
+    return jnp.mean(jnp.min(values, axis=0))
+
+
+def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key,
+           plan: ExecutionPlan | None = None):
+    """One MQN-CQR update: critic, Lagrange, actor, temperature, targets. Pure; jit it.
+    plan: how to execute it (default: the one `config.execution` names); every plan computes
+    the same numbers (`fast`)."""
+    plan = execution_plan(config.execution) if plan is None else plan
     critic = config.critic_net
     batch_size, act_dim = batch.actions.shape
     actor = TanhGaussianActor(act_dim, config.actor_hidden)
@@ -598,9 +396,7 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
     alpha = jnp.exp(log_alpha) if config.learn_alpha else jnp.asarray(config.alpha)
 
     # ---- TD target (eq. 18): min over the twin target critics, per fraction ----
-    # (named scopes label each pass in profiles: scripts/trace_update.py; the prediction and
-    # the TD target read the critic in blocks of the batch, `critic_batch_blocks`)
-    in_blocks = dataclasses.replace(critic, batch_blocks=config.critic_batch_blocks)
+    # (named scopes label each pass in profiles: scripts/trace_update.py)
     pred = sample_fractions(config.fraction_scheme, keys[0], batch_size, config.n_quantiles)
     targ = sample_fractions(config.fraction_scheme, keys[1], batch_size,
                             config.n_target_quantiles)
@@ -608,8 +404,9 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
     with jax.named_scope("td_target"):
         next_action, next_logp = tanh_gaussian_sample(
             keys[2], *actor.apply(policy, batch.next_obs), eps=eps)
-        z_next = in_blocks.quantiles(state.target_critic_params, batch.next_obs, next_action,
-                                     targ)
+        read = critic.quantiles if plan.plain else functools.partial(  # in blocks of the batch
+            fast_mqn_cqr.target_quantiles, plan, critic)
+        z_next = read(state.target_critic_params, batch.next_obs, next_action, targ)  # [E,B,N']
     z_next = jnp.min(z_next, axis=0)  # [B, N']
     not_done = (1.0 - batch.dones)[:, None]  # [B, 1]
     soft_bonus = alpha * next_logp[:, None] if config.backup_entropy else 0.0  # [B, 1]
@@ -629,8 +426,8 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
     ood_fractions, ood_index = penalty_fraction(config, keys[6], pred, ood_action.shape[:2])
 
     ood = (ood_action, ood_logq, ood_fractions, ood_index)
-    (critic_loss, (qr_loss, gaps)), grads = jax.value_and_grad(critic_loss_of, has_aux=True)(
-        state.critic_params, config, batch, pred, target, targ.weights, ood,
+    (critic_loss_value, (qr_loss, gaps)), grads = jax.value_and_grad(critic_loss, has_aux=True)(
+        state.critic_params, config, plan, batch, pred, target, targ.weights, ood,
         state.log_alpha_prime)
     updates, critic_opt = critic_tx.update(grads, state.critic_opt, state.critic_params)
     critic_params = optax.apply_updates(state.critic_params, updates)
@@ -652,8 +449,8 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
         mean, log_std = actor.apply(actor_params, jax.lax.stop_gradient(batch.obs))  # [B, A]
         action, logp = tanh_gaussian_sample(keys[7], mean, log_std, eps=eps)
         with jax.named_scope("actor_risk"):
-            value = actor_risk_sum(config, critic, critic_params, batch.obs, action, risk_at,
-                                   risk_weights) / batch_size  # mean_s min_k rho(Z_k(s, a))
+            value = actor_risk(config, plan, critic, critic_params, batch.obs, action,
+                               risk_at, risk_weights)  # mean_s min_k rho(Z_k(s, a))
         loss = warm_start_actor_loss(state.step, config.bc_warmup_steps, jnp.mean(alpha * logp),
                                      value, mean, log_std, batch.actions)
         return loss, (logp, value)
@@ -685,7 +482,7 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key):
         act_dim=state.act_dim,
     )
     metrics = dict(
-        critic_loss=critic_loss,
+        critic_loss=critic_loss_value,
         qr_loss=qr_loss,
         cql_gap=jnp.mean(gaps),
         alpha_prime=lagrange_alpha(log_alpha_prime),

@@ -338,8 +338,8 @@ def update(config: ORAACConfig, state: ORAACState, batch: Batch, key):
 
     def actor_loss_fn(actor_params):
         action = policy_action(config, actor_params, vae_params, batch.obs, keys[4], act_dim)
-        value = risk_values(critic, critic_params, batch.obs, action, risk_at, risk_weights,
-                            risk.low_tail)[0]  # [B]
+        value = risk_values(critic, critic_params, batch.obs, action, risk_at,
+                            risk_weights)[0]  # [B]
         return -jnp.mean(value)
 
     def policy_step(operand):

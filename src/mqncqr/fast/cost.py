@@ -10,14 +10,35 @@ import math
 import jax
 import jax.numpy as jnp
 
-from mqncqr.algos.mqn_cqr import penalty_in_prediction, reads_penalty_window
 from mqncqr.data.dataset import Batch
+from mqncqr.fast import CPU, PLANS, ExecutionPlan
+from mqncqr.fast import reads as fast_reads
+from mqncqr.fast.mqn_cqr import penalty_in_prediction, reads_penalty_window
+
+
+def plan_of(config) -> ExecutionPlan | None:
+    """The execution plan of a config as a CPU runs it (`auto` is `cpu` there; read without
+    starting JAX's backend), None for an algorithm without one."""
+    if not hasattr(config, "execution"):
+        return None
+    return CPU if config.execution == "auto" else PLANS[config.execution]
+
+
+def full_set_update(algo, config):
+    """(state, batch, key) -> one update, as the equivalent program without loops or blocks
+    over the batch, which a cost count sees whole (a loop body is counted once by XLA, a
+    while loop's trip count by nobody)."""
+    plan = plan_of(config)
+    if plan is None:
+        return lambda s, b, k: algo.update(config, s, b, k)
+    whole = dataclasses.replace(plan, penalty_by_fraction=False, critic_batch_blocks=1)
+    return lambda s, b, k: algo.update(config, s, b, k, plan=whole)
 
 
 def update_flops(algo, config, state, batch, key) -> float | None:
     """FLOP of one update from XLA's cost analysis of the lowered (unoptimised) program."""
     try:
-        lowered = jax.jit(lambda s, b, k: algo.update(config, s, b, k)).lower(state, batch, key)
+        lowered = jax.jit(full_set_update(algo, config)).lower(state, batch, key)
         cost = lowered.cost_analysis()
         if isinstance(cost, list | tuple):
             cost = cost[0]
@@ -26,29 +47,22 @@ def update_flops(algo, config, state, batch, key) -> float | None:
         return None
 
 
-def _full_set_config(config):
-    """The equivalent program without loops or blocks over the batch, which a cost count
-    sees whole (a loop body is counted once by XLA, a while loop's trip count by nobody)."""
-    if not hasattr(config, "penalty_by_fraction"):
-        return config
-    return dataclasses.replace(config, penalty_by_fraction=False, critic_batch_blocks=1)
-
-
 def penalty_column_flops(config) -> float:
     """FLOP of one fraction's third-layer matmul over the penalty's actions, both critics."""
     actions = 3 * config.num_penalty_actions if config.penalty == "cql" else 1
     return 2 * 2 * config.batch_size * actions * config.hidden**2
 
 
-def by_fraction_flops(config) -> float | None:
+def by_fraction_flops(config, plan: ExecutionPlan | None = None) -> float | None:
     """Expected FLOP the by-fraction penalty runs minus those of the full-set program it
     replaces. The loop visits V of the set's N fractions and runs 3 third-layer matmul
-    passes on each (forward, two backward: `Critic.read_index_reduced` keeps the forward's
+    passes on each (forward, two backward: `fast_reads.read_index_reduced` keeps the forward's
     outputs) where the full set runs 3 on all N; the rest of the penalty is the same. 0 when
     the loop is not used, None when V is not known in closed form (the median anchor under
     `count`)."""
-    if (not getattr(config, "penalty_by_fraction", False) or config.critic != "mqn"
-            or config.penalty in ("none", "location") or penalty_in_prediction(config)):
+    plan = plan_of(config) if plan is None else plan
+    if (plan is None or not plan.penalty_by_fraction or config.critic != "mqn"
+            or config.penalty in ("none", "location") or penalty_in_prediction(config, plan)):
         return 0.0
     column = penalty_column_flops(config)
     if config.gap_weight == "width":  # tau_c and its grid: all G cells are needed
@@ -60,58 +74,60 @@ def by_fraction_flops(config) -> float | None:
     return column * 3 * (visited - n_set)
 
 
-def window_flops(config, batch_devices: int = 1, draws: int = 512) -> float:
-    """Expected FLOP the actor's low-tail window skips (<= 0; `networks.Critic.weighted_sum`,
+def window_flops(config, batch_devices: int = 1, draws: int = 512,
+                 plan: ExecutionPlan | None = None) -> float:
+    """Expected FLOP the actor's low-tail window skips (<= 0; `fast_reads.weighted_sum`,
     which XLA's cost analysis counts at its largest branch, the whole set). Each block of
     states reads the smallest window that holds its weighted columns, so the window's mean
     size is estimated from `draws` blocks of fractions drawn as the update draws them (the
-    same functions), the blocks as `mqn_cqr.actor_risk_sum` and `blocks.per_device` make
+    same functions), the blocks as `mqn_cqr.actor_risk_sum` and `fast.blocks.per_device` make
     them. Per skipped fraction: both critics' third-layer matmul and its input gradient and
     the fraction embedding's layer on every state (the actor's pass differentiates the
     actions only)."""
-    from mqncqr import networks
     from mqncqr.risk import RiskMeasure, risk_fractions
 
     risk = RiskMeasure.parse(getattr(config, "risk", "neutral"))
-    if not (hasattr(config, "n_risk_quantiles") and risk.low_tail):
+    plan = plan_of(config) if plan is None else plan
+    if not (plan is not None and plan.actor_window and risk.low_tail):
         return 0.0
     critic, batch, k = config.critic_net, config.batch_size, config.n_risk_quantiles
-    blocks = networks.block_count(batch, k, config.critic_batch_blocks, width=config.hidden)
+    blocks = fast_reads.block_count(batch, k, plan.critic_batch_blocks, width=config.hidden)
     split = batch_devices if batch % (batch_devices * blocks) == 0 else 1
     group = batch // (blocks * split)
     fractions, weights = risk_fractions(critic, risk, jax.random.PRNGKey(0), draws * group, k,
                                         config.fraction_scheme, config.released_cvar_clip)
-    if not critic.reads_window(fractions, risk.low_tail):
+    if not fast_reads.reads_window(fractions, risk.low_tail):
         return 0.0
     c = critic.column_weights(fractions.tau, weights).reshape(draws, group, k)
-    first, last = jax.vmap(networks._column_range)(c)  # [draws] each
-    sizes = networks.window_sizes(k)
-    mean_size = float(jnp.mean(jnp.asarray(sizes)[networks.window_branch(sizes, first, last)]))
+    first, last = jax.vmap(fast_reads._column_range)(c)  # [draws] each
+    sizes = fast_reads.window_sizes(k)
+    mean_size = float(jnp.mean(jnp.asarray(sizes)[fast_reads.window_branch(sizes, first, last)]))
     ensemble, h = 2, config.hidden
     per_fraction = 2.0 * ensemble * batch * (2 * h * h + config.embed_dim * h)
     return per_fraction * (mean_size - k)
 
 
-def penalty_window_flops(config, draws: int = 256) -> float:
+def penalty_window_flops(config, draws: int = 256, plan: ExecutionPlan | None = None
+                         ) -> float:
     """Expected FLOP the `paper` penalty's window skips (<= 0; `penalty_window`: a switch over
     window sizes, which XLA's cost analysis counts at its largest branch, the whole set).
     The window's mean size is estimated from `draws` updates' fractions and indices, drawn
     as the update draws them (the same functions); each skipped fraction is charged
     `penalty_window_fraction_flops` (phi(tau) is computed for the whole set either way)."""
-    from mqncqr import networks
     from mqncqr.algos.mqn_cqr import penalty_fraction
     from mqncqr.fractions import sample_fractions
 
-    if not (hasattr(config, "penalty_window") and reads_penalty_window(config)):
+    plan = plan_of(config) if plan is None else plan
+    if not (plan is not None and reads_penalty_window(config, plan)):
         return 0.0
     critic, batch, n = config.critic_net, config.batch_size, config.n_quantiles
-    sizes = networks.read_window_sizes(n)
+    sizes = fast_reads.read_window_sizes(n)
 
     def size(key):  # one update's window
         pred = sample_fractions(config.fraction_scheme, key, batch, n)
         _, index = penalty_fraction(config, jax.random.fold_in(key, 1), pred, (batch, 1))
         c = critic.offset_weights(jnp.broadcast_to(pred.tau, (batch, n)), index)
-        return jnp.asarray(sizes)[networks.read_window(c, sizes)[1]]
+        return jnp.asarray(sizes)[fast_reads.read_window(c, sizes)[1]]
 
     # lax.map, not vmap: under a vmap the window would be the union of the draws'
     mean_size = float(jnp.mean(jax.jit(lambda keys: jax.lax.map(size, keys))(
@@ -138,7 +154,7 @@ def expected_update_flops(algo, config, state, batch, batch_devices: int = 1
     each block's gradient is computed with its value, nothing recomputed. The actor's
     low-tail window and the `paper` penalty's are counted at their expected sizes
     (`window_flops`, `penalty_window_flops`)."""
-    full_set = update_flops(algo, _full_set_config(config), state, batch, jax.random.PRNGKey(0))
+    full_set = update_flops(algo, config, state, batch, jax.random.PRNGKey(0))
     loop = by_fraction_flops(config)
     if full_set is None or loop is None:
         return full_set, None
@@ -180,11 +196,10 @@ def update_matmul_flops(algo, config, obs_dim: int, act_dim: int) -> float:
     (its full-set program plus the loop's expected difference; the median anchor, whose
     trip count has no closed form, as the full set); the actor's low-tail window is counted
     at the whole set, as when the device rule's steps were measured."""
-    flops_config = _full_set_config(config)
     key = jax.ShapeDtypeStruct((2,), jnp.uint32)
-    state = jax.eval_shape(lambda k: algo.init(flops_config, obs_dim, act_dim, k), key)
+    state = jax.eval_shape(lambda k: algo.init(config, obs_dim, act_dim, k), key)
     b = config.batch_size
     batch = Batch(*(jax.ShapeDtypeStruct(shape, jnp.float32) for shape in (
         (b, obs_dim), (b, act_dim), (b,), (b, obs_dim), (b,))))
-    jaxpr = jax.make_jaxpr(lambda s, x, k: algo.update(flops_config, s, x, k))(state, batch, key)
+    jaxpr = jax.make_jaxpr(full_set_update(algo, config))(state, batch, key)
     return matmul_flops(jaxpr.jaxpr) + (by_fraction_flops(config) or 0.0)

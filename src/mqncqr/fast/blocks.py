@@ -6,7 +6,7 @@ memory. When the loss is a sum over states (a quantile loss, an actor's risk), e
 value and gradient can be computed together while its activations are in cache, and only
 the summed gradient is kept. :func:`block_sum` does that under a custom VJP: its backward
 pass scales the stored gradient by the incoming cotangent. (The penalty's gap does the same
-inside its by-fraction loop: `networks.Critic.read_index_reduced`.)
+inside its by-fraction loop: `fast.reads.read_index_reduced`.)
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ _BATCH_MESH = contextvars.ContextVar("mqncqr_batch_mesh", default=None)
 @contextlib.contextmanager
 def batch_split(mesh):
     """While tracing inside it, the blocked passes (:func:`block_sum`, the by-fraction
-    penalty's `networks.Critic.read_index_reduced`) run on each device's share of a batch
+    penalty's `fast.reads.read_index_reduced`) run on each device's share of a batch
     split across `mesh`'s "batch" axis (None: one device), through :func:`per_device`, with
     one sum across devices at the end: left to XLA's partitioner, their scans would sum the
     gradients across devices at every block, and each such sum makes the faster device
@@ -104,7 +104,7 @@ def block_sum(fn, blocks: int, params, inputs, data, shared=(), branch=None):
     inside one `lax.switch`, the switch outside the differentiation: differentiating through
     a switch would keep every branch's residuals, zeros where a branch is not taken. The
     index should not be batched under a vmap (over seeds), where a switch on a batched index
-    runs every branch (`networks.read_window` gives the lanes' union).
+    runs every branch (`fast.reads.read_window` gives the lanes' union).
     """
     data, shared = jax.lax.stop_gradient((data, shared))
     fns = ((fn,) if branch is None else
