@@ -324,3 +324,23 @@ def test_atomic_writes_get_the_mode_a_plain_open_would_give(tmp_path):
         os.umask(mask)
     assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o644
     assert (tmp_path / "b.txt").stat().st_mode & 0o777 == 0o644
+
+
+def test_a_study_s_figures_draw_each_entry_as_its_own_curve(tmp_path):
+    """Two study entries of one algorithm, risk and dataset (a penalty study, say) are two
+    curves, named by their labels; without labels they are one, named by the dataset file's
+    name rather than its path."""
+    from mqncqr.plots import RunRecord, _groups
+
+    paths = []
+    for name in ("a", "b"):
+        path = tmp_path / name
+        path.mkdir()
+        (path / "config.json").write_text(json.dumps({
+            "algo": "mqn-cqr", "config": {"risk": "cvar:0.1"},
+            "run": {"dataset": "/data/hopper_medium-v5-official.hdf5", "seed": 0}}))
+        paths.append(path)
+    plain = [RunRecord(p) for p in paths]
+    assert list(_groups(plain)) == ["mqn-cqr cvar:0.1 on hopper_medium-v5-official.hdf5"]
+    labelled = [RunRecord(p, f"entry-{p.name}") for p in paths]
+    assert list(_groups(labelled)) == ["entry-a", "entry-b"]

@@ -580,7 +580,8 @@ def _learning_curves(runs: list[PlannedRun], out: Path) -> list[Path]:
     for dataset in dict.fromkeys(p.dataset for p in runs):
         folder = out / dataset if dataset else out
         folder.mkdir(parents=True, exist_ok=True)
-        records = [RunRecord(p.path) for p in runs if p.dataset == dataset]
+        records = [RunRecord(p.path, f"{p.label} ({p.config.risk})" if hasattr(
+            p.config, "risk") else p.label) for p in runs if p.dataset == dataset]
         figure = learning_curves(records, folder)
         figures += ([figure] if figure is not None else []) + diagnostics(records, folder)
     return figures

@@ -45,9 +45,11 @@ def _read_csv(path: Path) -> dict[str, np.ndarray]:
 
 
 class RunRecord:
-    """What the figures need from a run directory; ValueError if it is not one."""
+    """What the figures need from a run directory; ValueError if it is not one. Runs with the
+    same `label` are drawn as one curve (default: algorithm, risk and dataset; a study names
+    its entries)."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, label: str | None = None):
         self.path = Path(path)
         config_path = self.path / "config.json"
         if not config_path.is_file():
@@ -61,7 +63,8 @@ class RunRecord:
             self.path / "eval.csv").is_file() else {}
         run, cfg = self.config.get("run", {}), self.config.get("config", {})
         risk = cfg.get("risk", "neutral")
-        self.label = f"{self.config.get('algo')} {risk} on {run.get('dataset')}"
+        dataset = Path(str(run.get("dataset"))).name  # a file's name, not its whole path
+        self.label = label or f"{self.config.get('algo')} {risk} on {dataset}"
         self.seed = run.get("seed")
 
 
