@@ -116,11 +116,12 @@ def _one_core_per_worker(monkeypatch):
     function-scoped patch, so the two-paths learning runs do split across the 4 devices,
     which with both workers busy takes them no longer than one device would.)"""
     from mqncqr import train
+    from mqncqr.fast import cpu
 
     monkeypatch.setattr(train, "usable_cores", lambda: 1)
     # and the host's L2 cache unknown: auto's steps as the algorithms give them, whatever
     # CPU runs the suite (tests/test_batch_devices.py sets it where it matters)
-    monkeypatch.setattr(train, "l2_cache_bytes", lambda: None)
+    monkeypatch.setattr(cpu, "l2_cache_bytes", lambda: None)
 
 
 HIDDEN, EMBED = 16, 8

@@ -21,13 +21,13 @@ from mqncqr import train as train_module
 from mqncqr.algos import get_algorithm
 from mqncqr.fast import cost, reads
 from mqncqr.fast import cpu as fast_cpu
+from mqncqr.fast.cpu import l2_cache_bytes
 from mqncqr.tasks import get_task
 from mqncqr.train import (
     RunArgs,
     auto_batch_devices,
     auto_split_devices,
     batch_mesh,
-    l2_cache_bytes,
     make_train_chunk,
     replicated,
 )
@@ -175,20 +175,20 @@ def test_a_cpu_with_a_small_l2_cache_splits_across_two_devices_at_most(monkeypat
             (tmp_path / name / field).write_text(value + "\n")
     assert l2_cache_bytes(str(tmp_path)) == 512 * 2**10  # the function (conftest patches it)
     assert l2_cache_bytes(str(tmp_path / "missing")) is None
-    assert train_module._cache_size_bytes("2M") == 2 * 2**20
-    assert train_module._cache_size_bytes("?") is None
+    assert fast_cpu._cache_size_bytes("2M") == 2 * 2**20
+    assert fast_cpu._cache_size_bytes("?") is None
     mqn = dataclasses.replace(get_algorithm("mqn-cqr"), split_batch=((1.0, 2), (1.0, 4),
                                                                      (20.0, 8)))
     for l2, steps in ((512 * 2**10, ((1.0, 2),)), (2 * 2**20, mqn.split_batch),
                       (None, mqn.split_batch)):
-        monkeypatch.setattr(train_module, "l2_cache_bytes", lambda l2=l2: l2)
-        assert train_module.split_steps(mqn) == steps
+        monkeypatch.setattr(fast_cpu, "l2_cache_bytes", lambda l2=l2: l2)
+        assert fast_cpu.split_steps(mqn) == steps
     monkeypatch.setattr(train_module, "usable_cores", lambda: 2)
     config = dataclasses.replace(get_task("two-paths").configure(mqn.default_config()), **TINY)
     at = dataclasses.replace(mqn, split_batch=((0.0, 2), (0.0, 4), (0.0, 8)))
-    monkeypatch.setattr(train_module, "l2_cache_bytes", lambda: 512 * 2**10)
+    monkeypatch.setattr(fast_cpu, "l2_cache_bytes", lambda: 512 * 2**10)
     assert auto_split_devices(at, config, 2, 1) == 2
-    monkeypatch.setattr(train_module, "l2_cache_bytes", lambda: 2 * 2**20)
+    monkeypatch.setattr(fast_cpu, "l2_cache_bytes", lambda: 2 * 2**20)
     assert auto_split_devices(at, config, 2, 1) == 8
 
 

@@ -108,7 +108,7 @@ CASES = {
     "mqn-cqr-two-paths": Case("mqn-cqr", task="two-paths", scan_steps=250),
 }
 # the same split across 2, 4 and 8 CPU devices (`--batch-devices`; what `auto` takes for
-# each depends on the CPU: `train.split_steps`), whose programs run side by side on the cores
+# each depends on the CPU: `fast.cpu.split_steps`), whose programs run side by side on the cores
 for _name in ("mqn-cqr-cql", "mqn-cqr-cql-fast", "mqn-cqr-paper", "mqn-cqr-paper-5seeds",
               "mqn-cqr-paper-cvar", "mqn-cqr-two-paths", "mqn-cqr-pointmass"):
     for _devices in (2, 4, 8):

@@ -12,7 +12,6 @@ import contextlib
 import csv
 import dataclasses
 import functools
-import glob
 import hashlib
 import json
 import os
@@ -32,6 +31,7 @@ from mqncqr.algos import Algorithm
 from mqncqr.data.dataset import Batch, TransitionDataset
 from mqncqr.evaluate import EVAL_KEYS, evaluate
 from mqncqr.fast.blocks import batch_split
+from mqncqr.fast.cpu import split_steps
 from mqncqr.io import read_json, write_bytes_atomic, write_json_atomic
 
 PROGRESS_COLUMNS = ("step", "critic_loss", "actor_loss", "crossing_ratio", "z_low", "z_mean",
@@ -131,48 +131,6 @@ def usable_cores() -> int:
 
 
 _GFLOP_CACHE: dict = {}
-
-# The algorithms' 4- and 8-device steps pay where each core has a large L2 cache; with less
-# than LARGE_L2_BYTES per core, 2 devices beat them, so such a CPU splits across at most
-# SMALL_L2_MOST_DEVICES (docs/performance.md#the-default---batch-devices-auto)
-LARGE_L2_BYTES = 2 * 2**20
-SMALL_L2_MOST_DEVICES = 2
-
-
-def _cache_size_bytes(text: str) -> int | None:
-    """sysfs's cache size ('512K', '2048K', '2M') in bytes; None if unreadable."""
-    text = text.strip().upper()
-    scale = {"K": 2**10, "M": 2**20, "G": 2**30}.get(text[-1:], 1)
-    digits = text[:-1] if text[-1:] in "KMG" else text
-    return int(digits) * scale if digits.isdigit() else None
-
-
-def l2_cache_bytes(cache_dir: str = "/sys/devices/system/cpu/cpu0/cache") -> int | None:
-    """Bytes of the L2 cache of the first CPU (Linux sysfs); None where it is not known."""
-    for index in sorted(glob.glob(os.path.join(cache_dir, "index*"))):
-        try:
-            with open(os.path.join(index, "level")) as f:
-                level = f.read().strip()
-            with open(os.path.join(index, "type")) as f:
-                kind = f.read().strip()
-            with open(os.path.join(index, "size")) as f:
-                size = _cache_size_bytes(f.read())
-        except OSError:
-            continue
-        if level == "2" and kind in ("Unified", "Data"):
-            return size
-    return None
-
-
-def split_steps(algo: Algorithm) -> tuple:
-    """The (GFLOP, devices) steps `--batch-devices auto` takes on this CPU: the algorithm's
-    own, capped at SMALL_L2_MOST_DEVICES devices where the L2 cache per core is known to be
-    smaller than LARGE_L2_BYTES (where those steps were measured)."""
-    l2 = l2_cache_bytes()
-    if l2 is None or l2 >= LARGE_L2_BYTES:
-        return tuple(algo.split_batch)
-    return tuple(step for step in algo.split_batch if step[1] <= SMALL_L2_MOST_DEVICES)
-
 
 def auto_split_devices(algo: Algorithm, config, obs_dim: int, act_dim: int) -> int:
     """The CPU devices `--batch-devices auto` splits `algo`'s minibatch across on this machine:
