@@ -8,11 +8,23 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 RESULTS=docs/results/stochastic_mujoco
 
+restore() {  # a committed piece's finished cells (config, summary, logs): a fresh machine
+  # skips them instead of training them again (`compare` reads a run with a summary as done)
+  local piece="$RESULTS/$1" out="$2"
+  [ -d "$piece/cells" ] || return 0
+  mkdir -p "$out/runs"
+  cp -rn "$piece/cells/." "$out/runs/"
+  [ -e "$out/study.json" ] || cp "$piece/study.json" "$out/"
+}
+restore table runs/stochastic_mujoco
+restore penalty runs/penalty
+
 python scripts/make_datasets.py --only hopper-medium --no-progress
-mqncqr compare --study studies/hopper_medium_gate.toml --out runs/gate --no-progress
-python scripts/export_study.py runs/gate "$RESULTS/gate"
-# the table only under a protocol that passed: CQL at least BC's normalized mean
-python - <<'EOF'
+if [ ! -e "$RESULTS/table/results.json" ]; then  # else the gate passed once: the table started
+  mqncqr compare --study studies/hopper_medium_gate.toml --out runs/gate --no-progress
+  python scripts/export_study.py runs/gate "$RESULTS/gate"
+  # the table only under a protocol that passed: CQL at least BC's normalized mean
+  python - <<'EOF'
 import json, sys
 rows = {r["label"]: r["normalized_mean"]["mean"] for r in
         json.load(open("runs/gate/results.json"))["rows"]}
@@ -20,6 +32,7 @@ if rows["cql"] < rows["bc"]:
     sys.exit(f"the gate failed (CQL {rows['cql']:.1f} < BC {rows['bc']:.1f} normalized): "
              "grow the protocol first (docs/stochastic_mujoco.md)")
 EOF
+fi
 
 table() {  # cells of the table, one `--only` each
   for cell in "$@"; do
@@ -50,4 +63,9 @@ table hopper-medium/iqn-cqr hopper-medium/oraac hopper-medium/cql-released \
 penalty mqn-cqr-none mqn-cqr-paper
 
 python scripts/make_datasets.py --no-progress  # the other datasets
-table halfcheetah-medium walker2d-medium hopper-medium-replay hopper-expert
+for dataset in halfcheetah-medium walker2d-medium hopper-medium-replay hopper-expert; do
+  for label in mqn-cqr cql bc iqn-cqr cql-released mqn-cqr-released oraac; do
+    # O-RAAC has no settings for hopper-medium-replay (the study's `datasets` of its entry)
+    [ "$label/$dataset" = oraac/hopper-medium-replay ] || table "$dataset/$label"
+  done
+done
