@@ -344,3 +344,8 @@ def test_a_study_s_figures_draw_each_entry_as_its_own_curve(tmp_path):
     assert list(_groups(plain)) == ["mqn-cqr cvar:0.1 on hopper_medium-v5-official.hdf5"]
     labelled = [RunRecord(p, f"entry-{p.name}") for p in paths]
     assert list(_groups(labelled)) == ["entry-a", "entry-b"]
+    # outside a study, runs of one label whose configurations differ are numbered apart
+    (paths[1] / "config.json").write_text(json.dumps({
+        "algo": "mqn-cqr", "config": {"risk": "cvar:0.1", "penalty": "cql"},
+        "run": {"dataset": "/data/hopper_medium-v5-official.hdf5", "seed": 1}}))
+    assert [name[-3:] for name in _groups([RunRecord(p) for p in paths])] == ["[1]", "[2]"]

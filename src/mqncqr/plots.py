@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import csv
 import io
-from collections import defaultdict
+import json
+from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -77,10 +78,21 @@ def _save(fig, path: Path) -> Path:
 
 
 def _groups(runs: list[RunRecord]) -> dict[str, list[RunRecord]]:
-    groups = defaultdict(list)
+    """Runs by label, those of one label split further where their configurations differ
+    (seeds apart), the parts numbered: one curve is one configuration's seeds."""
+    by_config = defaultdict(list)
     for run in runs:
-        groups[run.label].append(run)
-    return dict(groups)
+        config = json.dumps(run.config.get("config", {}), sort_keys=True)
+        by_config[(run.label, config)].append(run)
+    counts = Counter(label for label, _ in by_config)
+    numbers = Counter()
+    groups = {}
+    for (label, _), members in by_config.items():
+        if counts[label] > 1:
+            numbers[label] += 1
+            label = f"{label} [{numbers[label]}]"
+        groups[label] = members
+    return groups
 
 
 def _band(ax, series: list[tuple[np.ndarray, np.ndarray]], label: str) -> None:
