@@ -15,7 +15,6 @@ same values and gradients faster (tests/test_fast_equals_plain.py).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import jax
@@ -404,9 +403,12 @@ def update(config: MQNCQRConfig, state: TrainState, batch: Batch, key,
     with jax.named_scope("td_target"):
         next_action, next_logp = tanh_gaussian_sample(
             keys[2], *actor.apply(policy, batch.next_obs), eps=eps)
-        read = critic.quantiles if plan.plain else functools.partial(  # in blocks of the batch
-            fast_mqn_cqr.target_quantiles, plan, critic)
-        z_next = read(state.target_critic_params, batch.next_obs, next_action, targ)  # [E,B,N']
+        if plan.plain:
+            z_next = critic.quantiles(state.target_critic_params, batch.next_obs, next_action,
+                                      targ)  # [E, B, N']
+        else:  # the same, read in blocks of the batch
+            z_next = fast_mqn_cqr.target_quantiles(plan, critic, state.target_critic_params,
+                                                   batch.next_obs, next_action, targ)
     z_next = jnp.min(z_next, axis=0)  # [B, N']
     not_done = (1.0 - batch.dones)[:, None]  # [B, 1]
     soft_bonus = alpha * next_logp[:, None] if config.backup_entropy else 0.0  # [B, 1]

@@ -57,7 +57,7 @@ def penalty_values(config, plan: ExecutionPlan, critic: Critic, params, obs, ood
 
     The penalty is where the update's activations are largest ([E, B, M, N, H] under
     `count`). An index of a full set is read one fraction at a time when
-    `penalty_by_fraction` is on (:meth:`fast.reads.read_index`).
+    `penalty_by_fraction` is on (:func:`fast.reads.read_index`).
     """
     batch, m = ood_action.shape[:2]
     if by_fraction := _by_fraction_reading(config, plan, critic, fractions, index, batch, m):
@@ -77,8 +77,8 @@ def penalty_ood_terms(config, plan: ExecutionPlan, critic: Critic, params, obs, 
 
     `cql`: E_s[logsumexp_m (Z_k(s, a_m, tau_c) - log q(a_m))]; `paper`: the mean of
     Z_k(s, a, tau_c). -> [E]. With `penalty_by_fraction` on an MQN it is read by
-    :meth:`fast.reads.read_index_reduced`, which computes its gradient with it, block by block
-    (the same numbers as `penalty_values`, tests/test_mqn_cqr_update.py).
+    :func:`fast.reads.read_index_reduced`, which computes its gradient with it, block by block
+    (the same numbers as `penalty_values`, tests/test_fast_equals_plain.py).
     """
     batch, m = ood_action.shape[:2]
     if config.penalty == "cql":
@@ -139,7 +139,7 @@ def prediction_terms(config, plan: ExecutionPlan, critic: Critic, params, obs, a
 
     With `critic_batch_blocks` > 1, it is a sum over blocks of states computed with its
     gradient block by block (`fast.blocks.block_sum`), each block's activations back-propagated
-    while in cache: the same numbers as the whole batch (tests/test_mqn_cqr_update.py).
+    while in cache: the same numbers as the whole batch (tests/test_fast_equals_plain.py).
     """
     batch, n = obs.shape[0], pred.tau.shape[-1]
     ood_action, index, ood_weight = (None, 0, 0.0) if penalty is None else penalty
