@@ -73,9 +73,13 @@ def test_the_cpu_plan_gives_the_plain_update(name, small_blocks):
     config = _config(**UPDATE_CASES[name])
     state = _initial_state(config.critic)
     batch, key = _batch(7), jax.random.PRNGKey(8)
-    (s_plain, m_plain), (s_fast, m_fast) = [
-        jax.jit(functools.partial(mqn_cqr.update, config, plan=plan))(state, batch, key)
-        for plan in (PLAIN, _plan(critic_batch_blocks=4, penalty_batch_blocks=4))]
+    plans = (PLAIN, _plan(critic_batch_blocks=4, penalty_batch_blocks=4))
+    updates = [functools.partial(mqn_cqr.update, config, plan=plan) for plan in plans]
+    # the fast plan does run its blocks (a scan over them), the plain one reads whole
+    plain_scans, fast_scans = (str(jax.make_jaxpr(u)(state, batch, key)).count(" scan[")
+                               for u in updates)
+    assert fast_scans > plain_scans
+    (s_plain, m_plain), (s_fast, m_fast) = [jax.jit(u)(state, batch, key) for u in updates]
     for metric, value in m_plain.items():
         assert float(m_fast[metric]) == pytest.approx(float(value), rel=1e-5, abs=1e-5), metric
     for params in ("critic_params", "actor_params", "target_critic_params"):

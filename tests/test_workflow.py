@@ -15,9 +15,11 @@ import numpy as np
 import pytest
 from conftest import assert_one_line_error, run_cli
 
+from mqncqr import train as train_module
 from mqncqr.algos import get_algorithm
 from mqncqr.cli import main
 from mqncqr.evaluate import EVAL_KEYS
+from mqncqr.provenance import source
 from mqncqr.tasks import get_task
 from mqncqr.train import (
     PROGRESS_COLUMNS,
@@ -97,19 +99,27 @@ def test_resume_after_interruption_gives_identical_parameters_and_logs(tmp_path,
     assert first["final"] == second["final"] and first["best"] == second["best"]
 
 
-def test_resume_cuts_rows_written_after_the_checkpoint(tmp_path):
-    """A crash between a log row and the next checkpoint: the extra rows are recomputed."""
+def test_resume_cuts_rows_written_after_the_checkpoint(tmp_path, monkeypatch):
+    """A crash between a log row and the next checkpoint: the extra rows are recomputed. The
+    config.json keeps the code that started the run and adds the one that resumed it."""
     algo, config, run, dataset, task = setup(steps=50)
     run = dataclasses.replace(run, checkpoint_every=50, eval_every=0)
     longer = dataclasses.replace(run, steps=100)
     train(algo, config, longer, dataset, task, tmp_path / "full")
+    assert json.loads((tmp_path / "full" / "config.json").read_text())["source"] == source()
+    started, resumed = ({"mqncqr_version": "0.1.0", "commit": c * 40, "modified": False}
+                        for c in "ab")
+    monkeypatch.setattr(train_module, "this_source", lambda: started)
     train(algo, config, run, dataset, task, tmp_path / "a")
     header = read_csv(tmp_path / "a" / "progress.csv")[0]
     with open(tmp_path / "a" / "progress.csv", "a", newline="") as f:  # a stale row at 75
         f.write("75," + ",".join(["0"] * (len(header) - 1)) + "\n")
+    monkeypatch.setattr(train_module, "this_source", lambda: resumed)
     train(algo, config, longer, dataset, task, tmp_path / "a", resume=True)
     assert read_csv(tmp_path / "a" / "progress.csv") == read_csv(tmp_path / "full" /
                                                                   "progress.csv")
+    record = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert record["source"] == started and record["resumed_with_source"] == resumed
 
 
 def test_resume_refuses_a_different_dataset(tmp_path):

@@ -31,6 +31,7 @@ import numpy as np
 from mqncqr.algos import get_algorithm
 from mqncqr.data.dataset import Batch
 from mqncqr.fast.cost import expected_update_flops
+from mqncqr.provenance import this_source
 from mqncqr.tasks import get_task
 from mqncqr.train import batch_mesh, compiler_options, make_train_chunk, replicated
 
@@ -298,4 +299,4 @@ def machine() -> dict:
     return {"platform": platform.platform(), "processor": platform.processor(),
             "cpu_model": cpu_model(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
             "backend": jax.default_backend(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
-            "devices": [str(d) for d in jax.devices()]}
+            "devices": [str(d) for d in jax.devices()], "source": this_source()}

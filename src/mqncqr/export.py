@@ -9,7 +9,6 @@ that has none is refused, never approximated.
 from __future__ import annotations
 
 import hashlib
-import importlib.metadata
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +16,7 @@ import numpy as np
 from mqncqr.algos import common, oraac
 from mqncqr.io import read_json, write_bytes_atomic
 from mqncqr.policy_file import encode_policy
+from mqncqr.provenance import mqncqr_version
 
 # TanhGaussianActor's log-std bounds (networks.py), which the stochastic draw applies
 LOG_STD_CLIP = (-20.0, 2.0)
@@ -83,13 +83,6 @@ def policy_bytes(algo, config, state, obs_dim: int, stochastic: bool = False,
         stochastic=stochastic, parameters=parameters,
         action_box={"low": [-1.0] * act_dim, "high": [1.0] * act_dim}, evaluation=evaluation,
         **header), networks)
-
-
-def mqncqr_version() -> str:
-    try:
-        return importlib.metadata.version("mqncqr")
-    except importlib.metadata.PackageNotFoundError:
-        return "unknown"
 
 
 def export_run(run_dir, out=None, checkpoint: str = "last", stochastic: bool = False):

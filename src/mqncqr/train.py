@@ -33,6 +33,7 @@ from mqncqr.evaluate import EVAL_KEYS, evaluate
 from mqncqr.fast.blocks import batch_split
 from mqncqr.fast.cpu import split_steps
 from mqncqr.io import read_json, write_bytes_atomic, write_json_atomic
+from mqncqr.provenance import this_source
 
 PROGRESS_COLUMNS = ("step", "critic_loss", "actor_loss", "crossing_ratio", "z_low", "z_mean",
                     "z_high", "q_data", "q_random")
@@ -441,11 +442,14 @@ class _RunHost:
         self.run, self.out = run, Path(out)
         self.loop = {"step": 0, "chunk": 0, "best_step": None, "best_score": None}
         self.resume = resume
+        saved = None
         if not resume:
             self.out = prepare_run_dir(self.out)
-        elif read_json(self.out / "config.json")["dataset"].get(
-                "fingerprint") != fingerprint:
-            raise ValueError(f"{self.out}: the dataset differs from the one the run started with")
+        else:
+            saved = read_json(self.out / "config.json")
+            if saved["dataset"].get("fingerprint") != fingerprint:
+                raise ValueError(f"{self.out}: the dataset differs from the one the run "
+                                 "started with")
         record = {
             "algo": algo.name, "run": dataclasses.asdict(run),
             "config": dataclasses.asdict(config), "dataset": {
@@ -458,6 +462,11 @@ class _RunHost:
         }
         if vmapped_seeds:
             record["vmapped_with_seeds"] = list(vmapped_seeds)
+        # the code that started the run, and the code of its latest resume where that differs
+        record["source"] = this_source()
+        if saved is not None and saved.get("source", this_source()) != this_source():
+            record["source"] = saved["source"]
+            record["resumed_with_source"] = this_source()
         self.record = record
         self.progress_log = self.eval_log = self.writer = self.mirror = None
         self.last_eval = None
