@@ -1071,3 +1071,13 @@ def test_scalar_q_read_as_rows_equals_a_numpy_mlp():
     np.testing.assert_allclose(single, expected[0, 0], rtol=1e-5, atol=1e-5)
     loss = lambda p: jnp.sum(jnp.sin(q.apply(p, obs, act)))  # noqa: E731
     assert "f32[12,16]" in str(jax.make_jaxpr(jax.grad(loss))(params))
+
+    def plain_loss(p):  # the same MLP on the lead axes as they are: its gradients too
+        x = jnp.concatenate([jnp.broadcast_to(obs, (3, 4, OBS)), act], -1)
+        for name in ("Dense_0", "Dense_1"):
+            x = jax.nn.relu(x @ p["params"][name]["kernel"] + p["params"][name]["bias"])
+        last = p["params"]["Dense_2"]
+        return jnp.sum(jnp.sin((x @ last["kernel"] + last["bias"])[..., 0]))
+    for a, b in zip(jax.tree_util.tree_leaves(jax.grad(loss)(params)),
+                    jax.tree_util.tree_leaves(jax.grad(plain_loss)(params)), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
