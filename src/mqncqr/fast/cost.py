@@ -10,10 +10,13 @@ import math
 import jax
 import jax.numpy as jnp
 
+from mqncqr.algos.mqn_cqr import penalty_fraction
 from mqncqr.data.dataset import Batch
 from mqncqr.fast import CPU, PLANS, ExecutionPlan
 from mqncqr.fast import reads as fast_reads
 from mqncqr.fast.mqn_cqr import penalty_in_prediction, reads_penalty_window
+from mqncqr.fractions import sample_fractions
+from mqncqr.risk import RiskMeasure, risk_fractions
 
 
 def plan_of(config) -> ExecutionPlan | None:
@@ -84,7 +87,6 @@ def window_flops(config, batch_devices: int = 1, draws: int = 512,
     them. Per skipped fraction: both critics' third-layer matmul and its input gradient and
     the fraction embedding's layer on every state (the actor's pass differentiates the
     actions only)."""
-    from mqncqr.risk import RiskMeasure, risk_fractions
 
     risk = RiskMeasure.parse(getattr(config, "risk", "neutral"))
     plan = plan_of(config) if plan is None else plan
@@ -114,9 +116,6 @@ def penalty_window_flops(config, draws: int = 256, plan: ExecutionPlan | None = 
     The window's mean size is estimated from `draws` updates' fractions and indices, drawn
     as the update draws them (the same functions); each skipped fraction is charged
     `penalty_window_fraction_flops` (phi(tau) is computed for the whole set either way)."""
-    from mqncqr.algos.mqn_cqr import penalty_fraction
-    from mqncqr.fractions import sample_fractions
-
     plan = plan_of(config) if plan is None else plan
     if not (plan is not None and reads_penalty_window(config, plan)):
         return 0.0
