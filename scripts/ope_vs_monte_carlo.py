@@ -113,7 +113,7 @@ def main() -> None:
             ope=result[where], states=where, ope_seconds=result["seconds"],
             monte_carlo=monte_carlo(task, policy, args.episodes, args.seed + 3 * 10**6,
                                     result["config"]["gamma"]),
-            own_critic=result["own_critic"],
+            own_critic=result["own_critic"], commit=commit,
             **{"final_normalized_worst_0.1": final.get("normalized_worst_0.1")}))
         out = dict(settings=settings, commit=commit, rows=rows, summary=summarize(rows))
         write_json_atomic(args.out, out)
