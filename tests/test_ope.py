@@ -177,6 +177,37 @@ def test_two_paths_estimates_match_the_closed_form():
     assert risky["cvar:0.1"] < 2 * estimates[1]["cvar:0.1"]  # the tail the actor must avoid
 
 
+def test_two_paths_l_estimates_carry_the_tail_through_three_backups():
+    """On two-paths-2 the path is chosen at the first step and its outcome paid two steps
+    later (later actions do nothing): the start state's estimates match
+    `two_paths.true_cvar(..., length=2)` once the tail has been backed up three times. With
+    twice the one-step test's updates (4,000) the safe path comes within 5%, the risky mean
+    within 10% (measured 2-7% too low in three fits: the two paths' outcomes blend a little
+    across the first action), CVaR_0.25 within 12%, and the risky CVaR_0.1 reads milder, as on
+    one step (-15.7 against -19.6; at 2,000 updates one seed had not carried the tail back at
+    all, docs/ope.md)."""
+    length = 2
+    dataset = get_task(f"two-paths-{length}").make_dataset(6000 * (length + 1), 0)
+    data = ope.evaluation_data(dataset, _constant(-0.5))
+    config = dataclasses.replace(FIT, steps=4000)
+    with optimised_compiles():
+        states, _ = ope.fit(config, data, seed=0, progress=False)
+    start = dataset.observations[ope.start_rows(dataset)][:1]
+    assert start[0, 0] == 1.0  # the first step's state
+    estimates = {}
+    for path, action in ((1, -0.5), (2, 0.5)):
+        got = ope.estimate(config, states, start, np.full((1, 1), action, np.float32))
+        for risk, eta, rel in (("neutral", 1.0, 0.1 if path == 2 else 0.05),
+                               ("cvar:0.25", 0.25, 0.12),
+                               ("cvar:0.1", 0.1, 0.3 if path == 2 else 0.05)):
+            truth = two_paths.true_cvar(path, eta, GAMMA, length)
+            assert got[risk]["estimate"] == pytest.approx(truth, rel=rel), (path, risk, got)
+        estimates[path] = {k: v["estimate"] for k, v in got.items()}
+    risky = estimates[2]
+    assert risky["cvar:0.1"] < risky["cvar:0.25"] < risky["neutral"]
+    assert risky["cvar:0.1"] < 2 * estimates[1]["cvar:0.1"]
+
+
 def _chain(size: int, seed: int) -> TransitionDataset:
     """s0 -> s1 (reward 0) -> end: the action at s1 picks the payoff (a < 0: -5; a >= 0: -3,
     or -20 with probability 0.1); the action at s0 does nothing. Uniform behaviour."""
