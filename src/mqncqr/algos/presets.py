@@ -67,8 +67,8 @@ def _task_presets() -> dict:
 
 
 # The CPU-scale protocol of the stochastic-MuJoCo study (docs/stochastic_mujoco.md#protocol,
-# where its cost and its gate are measured): one cell of 3 vmapped seeds in about 45 minutes
-# on 2 cores, 25,000 updates instead of 1M. With 40x fewer updates: the targets move 4x
+# where its cost and its gate are measured): 25,000 updates instead of 1M, so that a cell of
+# 3 vmapped seeds trains on a 2-core CPU. With 40x fewer updates: the targets move 4x
 # faster, so that values propagate over the horizon, and the actor clones the data for its
 # first 10,000 updates, since the critic's action gradients alone took it off the data.
 MUJOCO_CPU = dict(hidden=64, actor_hidden=256, n_quantiles=8, n_target_quantiles=8,
