@@ -14,7 +14,6 @@ optimistic one.
 from __future__ import annotations
 
 import argparse
-import subprocess
 import sys
 from pathlib import Path
 
@@ -24,6 +23,7 @@ import numpy as np
 
 from mqncqr.evaluate import worst_fraction_mean
 from mqncqr.io import read_json, write_json_atomic
+from mqncqr.provenance import commit as source_commit
 from mqncqr.risk import RiskMeasure, estimate_risk
 from mqncqr.tasks import get_task
 from mqncqr.train import load_run
@@ -80,8 +80,7 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                            cwd=Path(__file__).parent).stdout.strip()
+    commit = source_commit()
     records = []
     for run_dir in args.runs:
         try:

@@ -22,7 +22,6 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -40,6 +39,7 @@ from mqncqr.data.relabel import relabel
 from mqncqr.envs.stochastic import ENV_IDS
 from mqncqr.evaluate import normalize, worst_fraction_mean
 from mqncqr.io import write_json_atomic
+from mqncqr.provenance import commit as source_commit
 from mqncqr.tasks import D4RL_REFERENCE
 
 # (task, level) in the study's order: the three medium files first, then hopper's others.
@@ -68,14 +68,6 @@ def behaviour(path: Path, env_id: str) -> dict:
     return {"episodes": int(len(returns)), "mean_return": mean, "worst_0.1_return": worst,
             "normalized_mean": normalize(mean, reference),
             "normalized_worst_0.1": normalize(worst, reference)}
-
-
-def commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                              check=True, cwd=Path(__file__).parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def main() -> int:
@@ -140,7 +132,7 @@ def main() -> int:
                 "task": task, "level": level, "env_id": env_id,
                 "stochastic": "official" if make == "relabel" else "none",
                 "bytes": path.stat().st_size, "sha256": sha256(path),
-                "seconds": round(time.perf_counter() - start, 1), "commit": commit(),
+                "seconds": round(time.perf_counter() - start, 1), "commit": source_commit(),
                 "behaviour": behaviour(path, env_id), **how}
             write_json_atomic(manifest_path, manifest)
             print(f"{path}: {json.dumps(manifest['files'][path.name]['behaviour'])}")

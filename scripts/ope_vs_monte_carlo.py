@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +26,7 @@ from scipy.stats import spearmanr
 from mqncqr import ope
 from mqncqr.evaluate import run_episodes, worst_fraction_mean
 from mqncqr.io import read_json, write_json_atomic
+from mqncqr.provenance import commit as source_commit
 from mqncqr.tasks import get_task
 
 ETAS = (0.05, 0.1, 0.25)
@@ -89,8 +89,7 @@ def main() -> None:
                          embed_dim=args.embed_dim, n_quantiles=args.n_quantiles,
                          n_target_quantiles=args.n_quantiles, batch_size=args.batch_size,
                          target_update_rate=args.target_update_rate)
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                            cwd=Path(__file__).parent).stdout.strip()
+    commit = source_commit()
     settings = dict(config=dataclasses.asdict(base), episodes=args.episodes, seed=args.seed)
     record = read_json(args.out) if args.out.is_file() else None
     if record is not None and record["settings"] != json.loads(json.dumps(settings)):

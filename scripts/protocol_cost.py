@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import subprocess
 from pathlib import Path
 
 from mqncqr import bench
 from mqncqr.algos import get_algorithm
 from mqncqr.algos.presets import RUN_PRESETS, apply_presets
 from mqncqr.io import write_json_atomic
+from mqncqr.provenance import commit as source_commit
 
 PROTOCOL = "mujoco-cpu"
 ENTRIES = {  # label: (algorithm, presets, overrides)
@@ -49,8 +49,7 @@ def main() -> int:
     parser.add_argument("--only", nargs="*", default=list(ENTRIES))
     args = parser.parse_args()
     steps = RUN_PRESETS[PROTOCOL]["steps"]
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                            cwd=Path(__file__).parent).stdout.strip()
+    commit = source_commit()
     rows = []
     for label in args.only:
         row = bench.bench_case(label, case(*ENTRIES[label], args.seeds), repeats=3)

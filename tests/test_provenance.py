@@ -5,7 +5,7 @@ import subprocess
 
 import pytest
 
-from mqncqr.provenance import PACKAGE_DIR, source
+from mqncqr.provenance import PACKAGE_DIR, commit, source
 
 pytestmark = pytest.mark.skipif(
     subprocess.run(["git", "--version"], capture_output=True).returncode != 0,
@@ -58,3 +58,4 @@ def test_this_package_is_read_from_its_own_checkout_when_it_is_one():
         assert isinstance(record["modified"], bool)
     else:
         assert record["commit"] is None
+    assert commit() == (record["commit"] or "unknown")  # what the scripts' records cite

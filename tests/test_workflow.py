@@ -101,7 +101,8 @@ def test_resume_after_interruption_gives_identical_parameters_and_logs(tmp_path,
 
 def test_resume_cuts_rows_written_after_the_checkpoint(tmp_path, monkeypatch):
     """A crash between a log row and the next checkpoint: the extra rows are recomputed. The
-    config.json keeps the code that started the run and adds the one that resumed it."""
+    config.json keeps the code that started the run (None where it was not recorded) and adds
+    the one that resumed it."""
     algo, config, run, dataset, task = setup(steps=50)
     run = dataclasses.replace(run, checkpoint_every=50, eval_every=0)
     longer = dataclasses.replace(run, steps=100)
@@ -120,6 +121,12 @@ def test_resume_cuts_rows_written_after_the_checkpoint(tmp_path, monkeypatch):
                                                                   "progress.csv")
     record = json.loads((tmp_path / "a" / "config.json").read_text())
     assert record["source"] == started and record["resumed_with_source"] == resumed
+    del record["source"]  # a run made before runs recorded their code: not claimed by the resume
+    (tmp_path / "a" / "config.json").write_text(json.dumps(record))
+    train(algo, config, dataclasses.replace(run, steps=150), dataset, task, tmp_path / "a",
+          resume=True)
+    record = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert record["source"] is None and record["resumed_with_source"] == resumed
 
 
 def test_resume_refuses_a_different_dataset(tmp_path):

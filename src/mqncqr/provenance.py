@@ -44,3 +44,8 @@ def source(package_dir: Path = PACKAGE_DIR) -> dict:
 def this_source() -> dict:
     """`source()` of the running package, read once per process."""
     return source()
+
+
+def commit() -> str:
+    """HEAD of the running code's checkout, or "unknown" (what the scripts' records cite)."""
+    return this_source()["commit"] or "unknown"

@@ -462,10 +462,10 @@ class _RunHost:
         }
         if vmapped_seeds:
             record["vmapped_with_seeds"] = list(vmapped_seeds)
-        # the code that started the run, and the code of its latest resume where that differs
-        record["source"] = this_source()
-        if saved is not None and saved.get("source", this_source()) != this_source():
-            record["source"] = saved["source"]
+        # the code that started the run (None: a run older than this record), and the code of
+        # its latest resume where that differs
+        record["source"] = this_source() if saved is None else saved.get("source")
+        if record["source"] != this_source():
             record["resumed_with_source"] = this_source()
         self.record = record
         self.progress_log = self.eval_log = self.writer = self.mirror = None
